@@ -1,0 +1,63 @@
+"""Input validation shared by the public functions.
+
+The public front door accepts numpy or JAX arrays in OpenCV's layouts. Shapes are checked at trace time
+(they are static), and values are checked for finiteness when they are concrete; under `jax.jit` the
+value checks become `eqx.error_if` runtime checks so that a bad camera never turns silently into NaN.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def as_float_array(x, name: str) -> jax.Array:
+    """Convert `x` to a floating JAX array (integers become the default float dtype)."""
+    if x is None:
+        raise ValueError(f"{name} must be given, got None")
+    try:
+        arr = jnp.asarray(x)
+    except TypeError as e:
+        raise TypeError(f"{name} must be an array-like of numbers, got {type(x).__name__}") from e
+    if arr.dtype == jnp.bool_ or not (
+        jnp.issubdtype(arr.dtype, jnp.floating) or jnp.issubdtype(arr.dtype, jnp.integer)
+    ):
+        raise TypeError(f"{name} must be a real floating array, got dtype {arr.dtype}")
+    if not jnp.issubdtype(arr.dtype, jnp.floating):
+        arr = arr.astype(jnp.result_type(float))
+    return arr
+
+
+def is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def check_finite(x: jax.Array, name: str) -> jax.Array:
+    """Raise if `x` holds NaN or infinity: a `ValueError` now if concrete, a runtime error under jit."""
+    if is_concrete(x):
+        if not np.all(np.isfinite(np.asarray(x))):
+            raise ValueError(f"{name} contains non-finite values (NaN or inf): {np.asarray(x)}")
+        return x
+    return eqx.error_if(x, ~jnp.all(jnp.isfinite(x)), f"{name} contains non-finite values")
+
+
+def check_shape(x: jax.Array, shape: tuple, name: str) -> None:
+    """Check `x.shape` against `shape`, where `None` matches any size."""
+    ok = x.ndim == len(shape) and all(s is None or s == d for s, d in zip(shape, x.shape))
+    if not ok:
+        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name} must have shape {want}, got {tuple(x.shape)}")
+
+
+def points_last_axis(x: jax.Array, size: int, name: str) -> jax.Array:
+    """Accept (..., size) and OpenCV's (N, 1, size) layouts; return (..., size)."""
+    if x.ndim == 0 or x.shape[-1] != size:
+        raise ValueError(f"{name} must have shape (..., {size}) (or OpenCV's (N, 1, {size})), "
+                         f"got {tuple(x.shape)}")
+    return x
+
+
+def common_float_dtype(*arrays) -> jnp.dtype:
+    return jnp.result_type(*[a.dtype for a in arrays])

@@ -1,0 +1,48 @@
+"""A camera as a pytree: intrinsics plus a distortion model, with projection and unprojection."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from ._custom_types import Array, Bool, Float
+from .distortion import AbstractDistortion, NoDistortion
+from .pinhole import Intrinsics
+from .undistort import undistort_normalized
+
+
+class Camera(eqx.Module):
+    """Intrinsics and distortion. Points are in the camera frame (z along the optical axis)."""
+
+    intrinsics: Intrinsics
+    distortion: AbstractDistortion = NoDistortion()
+
+    def project(
+        self, points: Float[Array, "*batch 3"]
+    ) -> tuple[Float[Array, "*batch 2"], Bool[Array, "*batch"]]:
+        """Camera-frame points -> pixels, and a validity mask (`Z > 0`).
+
+        Invalid pixels are NaN; their gradients are zero, not NaN.
+        """
+        Z = points[..., 2]
+        valid = Z > 0
+        Z_safe = jnp.where(valid, Z, 1.0)
+        xy = points[..., :2] / Z_safe[..., None]
+        uv = self.intrinsics.to_pixels(self.distortion.distort(xy))
+        return jnp.where(valid[..., None], uv, jnp.nan), valid
+
+    def unproject(
+        self, uv: Float[Array, "*batch 2"], *, tol: float | None = None, max_iter: int = 50
+    ) -> tuple[Float[Array, "*batch 3"], Bool[Array, "*batch"]]:
+        """Pixels -> unit-norm rays in the camera frame, and the per-point convergence flag."""
+        xy, ok = self.undistort(uv, tol=tol, max_iter=max_iter)
+        ray = jnp.concatenate([xy, jnp.ones_like(xy[..., :1])], axis=-1)
+        return ray / jnp.linalg.norm(ray, axis=-1, keepdims=True), ok
+
+    def undistort(
+        self, uv: Float[Array, "*batch 2"], *, tol: float | None = None, max_iter: int = 50
+    ) -> tuple[Float[Array, "*batch 2"], Bool[Array, "*batch"]]:
+        """Pixels -> undistorted normalised coordinates `(X/Z, Y/Z)`, and the convergence flag."""
+        xd = self.intrinsics.to_normalized(uv)
+        return undistort_normalized(self.distortion, self.intrinsics, xd, tol=tol,
+                                    max_iter=max_iter)

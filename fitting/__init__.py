@@ -1,0 +1,1 @@
+"""fitting: estimation on top of diffcam's models (calibration, depth curves, IK, hand-eye)."""
