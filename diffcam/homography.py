@@ -1,0 +1,58 @@
+"""Plane-to-plane homographies: normalised DLT estimation and application.
+
+`H` maps source to destination points in homogeneous coordinates, `dst ~ H @ [src, 1]`, normalised so
+that `H[2, 2] = 1` where that is possible (as `cv2.findHomography` returns it). Estimation uses Hartley's
+normalisation (centroid to the origin, mean distance sqrt(2)) before the SVD, which is what keeps the DLT
+well conditioned with pixel coordinates.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from ._custom_types import Array, Float
+
+
+def _normalizer(p: Float[Array, "N 2"]) -> Float[Array, "3 3"]:
+    c = jnp.mean(p, axis=0)
+    d = jnp.mean(jnp.linalg.norm(p - c, axis=-1))
+    s = jnp.sqrt(2.0) / jnp.where(d > 0, d, 1.0)
+    z = jnp.zeros_like(s)
+    o = jnp.ones_like(s)
+    return jnp.stack(
+        [jnp.stack([s, z, -s * c[0]]), jnp.stack([z, s, -s * c[1]]), jnp.stack([z, z, o])]
+    )
+
+
+def apply_homography(H: Float[Array, "3 3"], p: Float[Array, "*batch 2"]) -> Float[Array, "*batch 2"]:
+    """Map points through `H` (with the homogeneous divide)."""
+    q = jnp.einsum("ij,...j->...i", H[:, :2], p) + H[:, 2]
+    return q[..., :2] / q[..., 2:]
+
+
+def find_homography(src: Float[Array, "N 2"], dst: Float[Array, "N 2"]) -> Float[Array, "3 3"]:
+    """Least-squares homography (normalised DLT) from N >= 4 point pairs; jit- and vmap-able.
+
+    With exactly 4 pairs in general position this is the exact perspective transform
+    (`cv2.getPerspectiveTransform`); with more it minimises the algebraic error of the normalised
+    points (no outlier rejection: pass inliers).
+    """
+    if src.shape != dst.shape or src.ndim != 2 or src.shape[-1] != 2:
+        raise ValueError(f"src and dst must both have shape (N, 2), got {src.shape} and {dst.shape}")
+    if src.shape[0] < 4:
+        raise ValueError(f"a homography needs at least 4 point pairs, got {src.shape[0]}")
+    Ts, Td = _normalizer(src), _normalizer(dst)
+    a = apply_homography(Ts, src)
+    b = apply_homography(Td, dst)
+    x, y = a[:, 0], a[:, 1]
+    u, v = b[:, 0], b[:, 1]
+    o, z = jnp.ones_like(x), jnp.zeros_like(x)
+    rows_u = jnp.stack([-x, -y, -o, z, z, z, u * x, u * y, u], axis=-1)
+    rows_v = jnp.stack([z, z, z, -x, -y, -o, v * x, v * y, v], axis=-1)
+    A = jnp.concatenate([rows_u, rows_v], axis=0)
+    # The null vector of A is the last right-singular vector; eigh of A^T A is cheaper and its
+    # gradient is defined when the smallest eigenvalue is simple (points in general position).
+    _, V = jnp.linalg.eigh(A.T @ A)
+    Hn = V[:, 0].reshape(3, 3)
+    H = jnp.linalg.inv(Td) @ Hn @ Ts
+    return H / H[2, 2]
