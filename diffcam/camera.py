@@ -20,16 +20,19 @@ class Camera(eqx.Module):
     def project(
         self, points: Float[Array, "*batch 3"]
     ) -> tuple[Float[Array, "*batch 2"], Bool[Array, "*batch"]]:
-        """Camera-frame points -> pixels, and a validity mask (`Z > 0`).
+        """Camera-frame points -> pixels, and a validity mask (`Z > 0` and finite).
 
         Invalid pixels are NaN; their gradients are zero, not NaN.
         """
-        Z = points[..., 2]
-        valid = Z > 0
-        Z_safe = jnp.where(valid, Z, 1.0)
-        xy = points[..., :2] / Z_safe[..., None]
-        uv = self.intrinsics.to_pixels(self.distortion.distort(xy))
-        return jnp.where(valid[..., None], uv, jnp.nan), valid
+        X, Y, Z = points[..., 0], points[..., 1], points[..., 2]
+        valid = (Z > 0) & jnp.isfinite(X) & jnp.isfinite(Y) & jnp.isfinite(Z)
+        iz = 1.0 / jnp.where(valid, Z, 1.0)
+        xd, yd = self.distortion.distort_xy(jnp.where(valid, X, 0.0) * iz,
+                                            jnp.where(valid, Y, 0.0) * iz)
+        K = self.intrinsics
+        u = jnp.where(valid, K.fx * xd + K.skew * yd + K.cx, jnp.nan)
+        v = jnp.where(valid, K.fy * yd + K.cy, jnp.nan)
+        return jnp.stack([u, v], axis=-1), valid
 
     def unproject(
         self, uv: Float[Array, "*batch 2"], *, tol: float | None = None, max_iter: int = 50

@@ -26,10 +26,23 @@ MODELS = ("opencv", "fisheye")
 
 
 class AbstractDistortion(eqx.Module):
-    """A distortion model: `distort` maps undistorted to distorted normalised coordinates."""
+    """A distortion model: `distort` maps undistorted to distorted normalised coordinates.
+
+    Subclasses implement `distort_xy` on separate x and y arrays: keeping the two coordinates apart
+    (instead of stacking them on a last axis) lets XLA fuse a whole Newton iteration into one loop.
+    `radial_profile(r)` is the distorted radius of an undistorted radius `r` along the radial part of
+    the model; undistortion uses it to find where the model folds over.
+    """
+
+    def distort_xy(self, x, y):
+        raise NotImplementedError
+
+    def radial_profile(self, r):
+        raise NotImplementedError
 
     def distort(self, xy: Float[Array, "*batch 2"]) -> Float[Array, "*batch 2"]:
-        raise NotImplementedError
+        xd, yd = self.distort_xy(xy[..., 0], xy[..., 1])
+        return jnp.stack([xd, yd], axis=-1)
 
     def coefficients(self) -> Float[Array, " k"]:
         """The coefficients in OpenCV's layout for this model."""
@@ -39,8 +52,11 @@ class AbstractDistortion(eqx.Module):
 class NoDistortion(AbstractDistortion):
     """The identity: an ideal pinhole."""
 
-    def distort(self, xy):
-        return xy
+    def distort_xy(self, x, y):
+        return x, y
+
+    def radial_profile(self, r):
+        return r
 
     def coefficients(self):
         return jnp.zeros((0,))
@@ -64,9 +80,17 @@ class OpenCVDistortion(AbstractDistortion):
     def coefficients(self):
         return self.coeffs[: self.count]
 
-    def distort(self, xy):
+    def radial_profile(self, r):
         k = self.coeffs
-        x, y = xy[..., 0], xy[..., 1]
+        r2 = r * r
+        num = 1 + r2 * (k[0] + r2 * (k[1] + r2 * k[4]))
+        den = 1 + r2 * (k[5] + r2 * (k[6] + r2 * k[7]))
+        # Past a zero of the rational denominator the model is not a lens any more: report it as a
+        # fold (a non-increasing profile) so that undistortion refuses points beyond it.
+        return jnp.where(den > 0, r * num / jnp.where(den > 0, den, 1.0), -jnp.inf)
+
+    def distort_xy(self, x, y):
+        k = self.coeffs
         r2 = x * x + y * y
         r4 = r2 * r2
         a1 = 2 * x * y
@@ -86,7 +110,7 @@ class OpenCVDistortion(AbstractDistortion):
             xt = (H[0, 0] * xd + H[0, 1] * yd + H[0, 2]) / w
             yt = (H[1, 0] * xd + H[1, 1] * yd + H[1, 2]) / w
             xd, yd = xt, yt
-        return jnp.stack([xd, yd], axis=-1)
+        return xd, yd
 
 
 def tilt_matrix(tau_x, tau_y) -> Float[Array, "3 3"]:
@@ -124,9 +148,15 @@ class FisheyeDistortion(AbstractDistortion):
     def coefficients(self):
         return self.coeffs
 
-    def distort(self, xy):
+    def radial_profile(self, r):
         k = self.coeffs
-        r2 = xy[..., 0] ** 2 + xy[..., 1] ** 2
+        theta = jnp.arctan(r)
+        t2 = theta * theta
+        return theta * (1 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3]))))
+
+    def distort_xy(self, x, y):
+        k = self.coeffs
+        r2 = x * x + y * y
         # atan(r)/r has a removable singularity at r = 0: use its Taylor series there, and feed the exact
         # branch a safe r so that neither branch makes a NaN in the value or the gradient.
         small = r2 < 1e-12
@@ -138,7 +168,7 @@ class FisheyeDistortion(AbstractDistortion):
         exact = theta / r_safe * poly
         taylor = 1 + r2 * (k[0] - 1.0 / 3.0)
         scale = jnp.where(small, taylor, exact)
-        return xy * scale[..., None]
+        return x * scale, y * scale
 
 
 def make_distortion(dist_coeffs, model: str) -> AbstractDistortion:

@@ -3,7 +3,7 @@
 Convention (OpenCV's camera matrix `K = [[fx, skew, cx], [0, fy, cy], [0, 0, 1]]`):
 `u = fx * x + skew * y + cx`, `v = fy * y + cy`, where `(x, y)` are distorted normalised coordinates.
 Note that OpenCV's own `projectPoints`, `undistortPoints` and `initUndistortRectifyMap` ignore `K[0, 1]`;
-diffcam honours it (the fisheye `alpha` of `cv2.fisheye` is `skew / fx`). With skew = 0 the numbers agree.
+diffcam honours it (the fisheye `alpha` of `cv2.fisheye` is `skew / fx`). With skew = 0 they agree.
 """
 
 from __future__ import annotations

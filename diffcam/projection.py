@@ -1,9 +1,11 @@
 """The OpenCV-named front door: `project_points`, `undistort_points`, `init_undistort_rectify_map`.
 
 These take numpy or JAX arrays in OpenCV's layouts (`(N, 3)` or `(N, 1, 3)` points, `(3,)` or `(3, 1)`
-vectors, `(k,)` or `(1, k)` coefficients) and return JAX arrays. Shapes are checked when called, camera
-parameters are checked for finiteness and sense, and per-point failures (a point behind the camera, a
-pixel where the lens model cannot be inverted) raise unless the caller asks for the per-point mask.
+vectors, `(k,)` or `(1, k)` coefficients) and return JAX arrays. Shapes are checked when called; camera
+parameters are checked for finiteness and sense (on the host when they are concrete, by `eqx.error_if`
+when traced); per-point failures (a point behind the camera, a pixel where the lens model cannot be
+inverted) raise unless the caller asks for the per-point mask. Each function is one jitted computation,
+so a warm call costs one dispatch.
 """
 
 from __future__ import annotations
@@ -18,30 +20,30 @@ import numpy as np
 from . import _checks
 from ._custom_types import Array, Float
 from .camera import Camera
-from .distortion import MODELS, make_distortion
+from .distortion import MODELS, OPENCV_COUNTS, make_distortion
 from .pinhole import Intrinsics
 from .rotation import rodrigues
 
 __all__ = ["camera_from_opencv", "init_undistort_rectify_map", "project_points", "undistort_points"]
 
 
-def _camera_matrix(K, name="camera_matrix") -> jax.Array:
-    K = _checks.as_float_array(K, name)
+def _check_camera_matrix(K: jax.Array, name: str) -> None:
     _checks.check_shape(K, (3, 3), name)
-    K = _checks.check_finite(K, name)
     if _checks.is_concrete(K):
         Kn = np.asarray(K)
+        if not np.all(np.isfinite(Kn)):
+            raise ValueError(f"{name} contains non-finite values: {Kn.tolist()}")
         if not (Kn[0, 0] > 0 and Kn[1, 1] > 0):
             raise ValueError(f"{name} must have positive focal lengths, got fx={Kn[0, 0]}, "
                              f"fy={Kn[1, 1]}")
-        if not np.allclose(Kn[2], [0.0, 0.0, 1.0]):
-            raise ValueError(f"{name} must have last row [0, 0, 1], got {Kn[2]}")
-        if Kn[1, 0] != 0:
-            raise ValueError(f"{name} must be upper triangular, got K[1, 0] = {Kn[1, 0]}")
-    return K
+        # A small tolerance lets finite-difference checks perturb every entry; the entries outside
+        # fx, fy, cx, cy and skew are not read.
+        if not np.allclose(Kn[2], [0.0, 0.0, 1.0], rtol=0, atol=1e-5) or abs(Kn[1, 0]) > 1e-5:
+            raise ValueError(f"{name} must be [[fx, skew, cx], [0, fy, cy], [0, 0, 1]], got "
+                             f"{Kn.tolist()}")
 
 
-def _dist_coeffs(D, model: str) -> jax.Array:
+def _prepare_dist(D, model: str) -> jax.Array:
     if model not in MODELS:
         raise ValueError(f"model must be one of {MODELS}, got {model!r}")
     if D is None:
@@ -51,15 +53,38 @@ def _dist_coeffs(D, model: str) -> jax.Array:
         D = D.reshape(-1)
     if D.ndim != 1:
         raise ValueError(f"dist_coeffs must be a vector (k,), (k, 1) or (1, k), got {tuple(D.shape)}")
-    return _checks.check_finite(D, "dist_coeffs")
+    n = D.shape[0]
+    if model == "fisheye" and n != 4:
+        raise ValueError(f"the fisheye model takes exactly 4 coefficients (k1..k4), got {n}")
+    if model == "opencv" and n not in (0,) + OPENCV_COUNTS:
+        raise ValueError(f"OpenCV distortion takes 4, 5, 8, 12 or 14 coefficients (or none), got {n}")
+    if _checks.is_concrete(D) and not np.all(np.isfinite(np.asarray(D))):
+        raise ValueError(f"dist_coeffs contains non-finite values: {np.asarray(D).tolist()}")
+    return D
 
 
-def _vec3(v, name) -> jax.Array:
+def _prepare_vec3(v, name) -> jax.Array:
     v = _checks.as_float_array(v, name)
     if v.size != 3:
         raise ValueError(f"{name} must have 3 elements ((3,), (3, 1) or (1, 3)), got shape "
                          f"{tuple(v.shape)}")
-    return _checks.check_finite(v.reshape(3), name)
+    if _checks.is_concrete(v) and not np.all(np.isfinite(np.asarray(v))):
+        raise ValueError(f"{name} contains non-finite values: {np.asarray(v).ravel().tolist()}")
+    return v.reshape(3)
+
+
+
+def _guard_params(out, params: dict):
+    # Concrete parameters were checked on the host; traced ones are checked at run time.
+    for name, p in params.items():
+        if p is not None and not _checks.is_concrete(p):
+            out = eqx.error_if(out, ~jnp.all(jnp.isfinite(p)), f"{name} contains non-finite values")
+    return out
+
+
+def _build_camera(K, D, model, dtype) -> Camera:
+    K = K.astype(dtype)
+    return Camera(Intrinsics.from_matrix(K), make_distortion(D.astype(dtype), model))
 
 
 def camera_from_opencv(camera_matrix, dist_coeffs=None, *, model: str = "opencv") -> Camera:
@@ -68,14 +93,18 @@ def camera_from_opencv(camera_matrix, dist_coeffs=None, *, model: str = "opencv"
     `model="opencv"` takes 0, 4, 5, 8, 12 or 14 coefficients (0 or None: no distortion);
     `model="fisheye"` takes the 4 Kannala-Brandt coefficients of `cv2.fisheye`.
     """
-    K = _camera_matrix(camera_matrix)
-    D = _dist_coeffs(dist_coeffs, model)
-    dtype = jnp.result_type(K.dtype, D.dtype)
-    return Camera(Intrinsics.from_matrix(K.astype(dtype)), make_distortion(D.astype(dtype), model))
+    K = _checks.as_float_array(camera_matrix, "camera_matrix")
+    _check_camera_matrix(K, "camera_matrix")
+    D = _prepare_dist(dist_coeffs, model)
+    return _build_camera(K, D, model, jnp.result_type(K.dtype, D.dtype))
 
 
-@functools.partial(jax.jit, static_argnames=("throw",))
-def _project(camera, R, tvec, points, throw: bool):
+@functools.partial(jax.jit, static_argnames=("model", "throw"))
+def _project(points, rvec, tvec, K, D, model, throw):
+    dtype = jnp.result_type(points.dtype, rvec.dtype, tvec.dtype, K.dtype, D.dtype)
+    camera = _build_camera(K, D, model, dtype)
+    rvec, tvec, points = rvec.astype(dtype), tvec.astype(dtype), points.astype(dtype)
+    R = rvec if rvec.ndim == 2 else rodrigues(rvec)
     Xc = jnp.einsum("ij,...j->...i", R, points) + tvec
     uv, valid = camera.project(Xc)
     if throw:
@@ -108,35 +137,36 @@ def project_points(
     - `return_valid`: if False, a point behind the camera (`Z <= 0`) or with non-finite coordinates
       raises an error; if True, the function returns `(pixels, valid)` and invalid pixels are NaN.
 
-    **Returns:** `(..., 2)` pixels (and the `(...)` validity mask with `return_valid=True`).
+    **Returns:** `(..., 2)` pixels (and the `(...)` validity mask with `return_valid=True`), in the
+    promoted dtype of the inputs (float64 only when x64 is enabled).
     """
     pts = _checks.points_last_axis(_checks.as_float_array(object_points, "object_points"), 3,
                                    "object_points")
-    camera = camera_from_opencv(camera_matrix, dist_coeffs, model=model)
+    K = _checks.as_float_array(camera_matrix, "camera_matrix")
+    _check_camera_matrix(K, "camera_matrix")
+    D = _prepare_dist(dist_coeffs, model)
     rv = _checks.as_float_array(rvec, "rvec")
     if rv.shape == (3, 3):
-        R = _checks.check_finite(rv, "rvec")
+        if _checks.is_concrete(rv) and not np.all(np.isfinite(np.asarray(rv))):
+            raise ValueError("rvec (a rotation matrix) contains non-finite values")
     else:
-        R = rodrigues(_vec3(rv, "rvec"))
-    t = _vec3(tvec, "tvec")
-    dtype = jnp.result_type(pts.dtype, R.dtype, t.dtype, camera.intrinsics.fx.dtype)
-    camera = jax.tree.map(lambda a: a.astype(dtype), camera)
-    uv, valid = _project(camera, R.astype(dtype), t.astype(dtype), pts.astype(dtype),
-                         throw=not return_valid)
+        rv = _prepare_vec3(rv, "rvec")
+    t = _prepare_vec3(tvec, "tvec")
+    uv, valid = _project(pts, rv, t, K, D, model, not return_valid)
+    uv = _guard_params(uv, {"camera_matrix": K, "dist_coeffs": D, "rvec": rv, "tvec": t})
     return (uv, valid) if return_valid else uv
 
 
-@functools.partial(jax.jit, static_argnames=("throw", "tol", "max_iter"))
-def _undistort(camera, uv, R, P, throw, tol, max_iter):
-    xy, ok = camera.undistort(uv, tol=tol, max_iter=max_iter)
+@functools.partial(jax.jit, static_argnames=("model", "throw", "tol", "max_iter"))
+def _undistort(uv, K, D, R, P, model, throw, tol, max_iter):
+    dtype = jnp.result_type(uv.dtype, K.dtype, D.dtype)
+    camera = _build_camera(K, D, model, dtype)
+    xy, ok = camera.undistort(uv.astype(dtype), tol=tol, max_iter=max_iter)
     if R is not None or P is not None:
-        h = jnp.concatenate([xy, jnp.ones_like(xy[..., :1])], axis=-1)
-        M = jnp.eye(3, dtype=xy.dtype)
-        if R is not None:
-            M = R
+        M = jnp.eye(3, dtype=dtype) if R is None else R.astype(dtype)
         if P is not None:
-            M = P[:3, :3] @ M
-        h = jnp.einsum("ij,...j->...i", M, h)
+            M = P[:3, :3].astype(dtype) @ M
+        h = jnp.einsum("ij,...j->...i", M, jnp.concatenate([xy, jnp.ones_like(xy[..., :1])], -1))
         xy = h[..., :2] / h[..., 2:]
     if throw:
         xy = eqx.error_if(
@@ -162,47 +192,52 @@ def undistort_points(
 
     With `R` and `P` left at None the result is the undistorted normalised point `(X/Z, Y/Z)` whose
     projection is the input pixel; `R` (3x3) rotates the ray and `P` (3x3 or 3x4) re-projects it, as in
-    OpenCV. The inversion runs a damped Newton iteration per point until the re-projection error is below
-    `tol` pixels (default 1e-9 px in float64, 1e-3 px in float32).
+    OpenCV. The inversion runs Newton's method per point until the re-projection error is below `tol`
+    pixels (default 1e-9 px in float64, 1e-3 px in float32); see `diffcam.undistort`.
 
     **Returns:** `(..., 2)` points; with `return_converged=True`, `(points, converged)` where points that
     did not converge (or lie past a fold of the lens model) are NaN. Without it such points raise.
     """
     uv = _checks.points_last_axis(_checks.as_float_array(image_points, "image_points"), 2,
                                   "image_points")
-    camera = camera_from_opencv(camera_matrix, dist_coeffs, model=model)
+    K = _checks.as_float_array(camera_matrix, "camera_matrix")
+    _check_camera_matrix(K, "camera_matrix")
+    D = _prepare_dist(dist_coeffs, model)
     if R is not None:
         R = _checks.as_float_array(R, "R")
         _checks.check_shape(R, (3, 3), "R")
-        R = _checks.check_finite(R, "R")
     if P is not None:
         P = _checks.as_float_array(P, "P")
         if P.shape not in ((3, 3), (3, 4)):
             raise ValueError(f"P must have shape (3, 3) or (3, 4), got {tuple(P.shape)}")
-        P = _checks.check_finite(P, "P")
-    dtype = jnp.result_type(uv.dtype, camera.intrinsics.fx.dtype)
-    camera = jax.tree.map(lambda a: a.astype(dtype), camera)
-    cast = lambda a: None if a is None else a.astype(dtype)
-    xy, ok = _undistort(camera, uv.astype(dtype), cast(R), cast(P), not return_converged, tol,
-                        max_iter)
+    for name, M in (("R", R), ("P", P)):
+        if M is not None and _checks.is_concrete(M) and not np.all(np.isfinite(np.asarray(M))):
+            raise ValueError(f"{name} contains non-finite values")
+    xy, ok = _undistort(uv, K, D, R, P, model, not return_converged, tol, max_iter)
+    xy = _guard_params(xy, {"camera_matrix": K, "dist_coeffs": D, "R": R, "P": P})
     return (xy, ok) if return_converged else xy
 
 
-@functools.partial(jax.jit, static_argnames=("size",))
-def _rectify_map(camera, R, newK, size):
+@functools.partial(jax.jit, static_argnames=("model", "size"))
+def _rectify_map(K, D, R, newK, model, size):
+    dtype = jnp.result_type(K.dtype, D.dtype, R.dtype, newK.dtype)
+    camera = _build_camera(K, D, model, dtype)
     w, h = size
-    iR = jnp.linalg.inv(newK @ R)
-    v, u = jnp.meshgrid(jnp.arange(h, dtype=R.dtype), jnp.arange(w, dtype=R.dtype), indexing="ij")
+    iR = jnp.linalg.inv(newK.astype(dtype) @ R.astype(dtype))
+    v, u = jnp.meshgrid(jnp.arange(h, dtype=dtype), jnp.arange(w, dtype=dtype), indexing="ij")
     X = iR[0, 0] * u + iR[0, 1] * v + iR[0, 2]
     Y = iR[1, 0] * u + iR[1, 1] * v + iR[1, 2]
     W = iR[2, 0] * u + iR[2, 1] * v + iR[2, 2]
     ahead = W > 0
     Ws = jnp.where(ahead, W, 1.0)
-    uv = camera.intrinsics.to_pixels(camera.distortion.distort(jnp.stack([X / Ws, Y / Ws], -1)))
+    xd, yd = camera.distortion.distort_xy(X / Ws, Y / Ws)
+    K_ = camera.intrinsics
+    mx = K_.fx * xd + K_.skew * yd + K_.cx
+    my = K_.fy * yd + K_.cy
     # Rays that leave through the back of the camera map nowhere: -1 is outside every image, so
     # cv2.remap fills them with the border value.
-    uv = jnp.where(ahead[..., None], uv, -1.0)
-    return uv[..., 0].astype(jnp.float32), uv[..., 1].astype(jnp.float32)
+    mx, my = jnp.where(ahead, mx, -1.0), jnp.where(ahead, my, -1.0)
+    return mx.astype(jnp.float32), my.astype(jnp.float32)
 
 
 def init_undistort_rectify_map(
@@ -223,14 +258,24 @@ def init_undistort_rectify_map(
 
     **Returns:** `(map_x, map_y)`, float32 arrays of shape `(height, width)` (OpenCV's `CV_32FC1`).
     """
-    camera = camera_from_opencv(camera_matrix, dist_coeffs, model=model)
-    dtype = camera.intrinsics.fx.dtype
-    R = jnp.eye(3, dtype=dtype) if R is None else _checks.as_float_array(R, "R")
+    K = _checks.as_float_array(camera_matrix, "camera_matrix")
+    _check_camera_matrix(K, "camera_matrix")
+    D = _prepare_dist(dist_coeffs, model)
+    R = jnp.eye(3, dtype=K.dtype) if R is None else _checks.as_float_array(R, "R")
     _checks.check_shape(R, (3, 3), "R")
-    R = _checks.check_finite(R, "R")
-    newK = camera.intrinsics.matrix() if new_camera_matrix is None else _camera_matrix(
-        new_camera_matrix, "new_camera_matrix")
-    size = tuple(int(s) for s in image_size)
+    if _checks.is_concrete(R) and not np.all(np.isfinite(np.asarray(R))):
+        raise ValueError("R contains non-finite values")
+    if new_camera_matrix is None:
+        newK = K
+    else:
+        newK = _checks.as_float_array(new_camera_matrix, "new_camera_matrix")
+        _check_camera_matrix(newK, "new_camera_matrix")
+    try:
+        size = tuple(int(s) for s in image_size)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"image_size must be (width, height), got {image_size!r}") from e
     if len(size) != 2 or min(size) <= 0:
         raise ValueError(f"image_size must be (width, height) with positive sizes, got {image_size}")
-    return _rectify_map(camera, R.astype(dtype), newK.astype(dtype), size)
+    maps = _rectify_map(K, D, R, newK, model, size)
+    return _guard_params(maps, {"camera_matrix": K, "dist_coeffs": D, "R": R,
+                                "new_camera_matrix": newK})
