@@ -58,49 +58,64 @@ def _px_err2(K: Intrinsics, rx, ry):
     return ex * ex + ey * ey
 
 
-def _fast_newton(dist, K, xd, yd, steps):
+def _fenced(pred, fn, *operands):
+    """`fn(*operands)` where `pred` holds (NaN elsewhere), behind a control-flow boundary.
+
+    XLA on the CPU fuses an unrolled Newton chain into every consumer of its result (a concatenate, a
+    reduction), computing it again for each, which made undistortion 3-5x slower; an
+    `optimization_barrier` does not stop that, a `cond` branch boundary does.
+    """
+    shapes = jax.eval_shape(fn, *operands)
+    nan = lambda *_: jax.tree.map(lambda t: jnp.full(t.shape, jnp.nan, t.dtype), shapes)
+    return lax.cond(pred, fn, nan, *operands)
+
+
+def _accept(dist, K, xd, yd, x, y, tol2, r_fold2):
+    """The solution as one complex array, NaN where it is not a converged, physical preimage."""
+    u, v, a, b, c, d = _value_and_jacobian(dist, x, y)
+    ok = (_px_err2(K, u - xd, v - yd) <= tol2) & (a * d - b * c > 0) & (x * x + y * y < r_fold2)
+    ok = ok & jnp.isfinite(x) & jnp.isfinite(y)
+    nan = jnp.full_like(x, jnp.nan)
+    return lax.complex(jnp.where(ok, x, nan), jnp.where(ok, y, nan))
+
+
+def _fast_newton(dist, K, xd, yd, steps, tol2, r_fold2):
     x, y = xd, yd
     for _ in range(steps):
         u, v, a, b, c, d = _value_and_jacobian(dist, x, y)
         sx, sy = _solve2(a, b, c, d, u - xd, v - yd)
         x, y = x - sx, y - sy
-    # One complex output keeps XLA from splitting the unrolled steps into many passes over memory.
-    return lax.complex(x, y)
+    # A single complex output keeps XLA from splitting the unrolled steps into many memory passes.
+    return _accept(dist, K, xd, yd, x, y, tol2, r_fold2)
 
 
-def _residual_and_det(dist, K, xd, yd, x, y):
-    u, v, a, b, c, d = _value_and_jacobian(dist, x, y)
-    return lax.complex(_px_err2(K, u - xd, v - yd), a * d - b * c)
-
-
-def _damped_newton(dist, K, xd, yd, x, y, e2, det, tol2, max_iter):
-    """Damped Newton for the points with `e2 > tol2`; a no-op (zero iterations) when there are none."""
-    # Points the fast path left unconverged (perhaps diverged) restart from the distorted point.
-    bad = ~(e2 <= tol2)
-    x, y = jnp.where(bad, xd, x), jnp.where(bad, yd, y)
-    e2 = jnp.where(bad, jnp.inf, e2)
-    state = (0, x, y, e2, det, jnp.ones_like(x))
+def _damped_newton(dist, K, xd, yd, z, tol2, r_fold2, max_iter):
+    """Damped Newton for the points the fast path left as NaN, restarted from the distorted point."""
+    bad = jnp.isnan(jnp.real(z))
+    x, y = jnp.where(bad, xd, jnp.real(z)), jnp.where(bad, yd, jnp.imag(z))
+    # Converged points get e2 = 0, which no trial step can beat: they stay as they are.
+    e2 = jnp.where(bad, jnp.inf, 0.0)
+    state = (0, x, y, e2, jnp.ones_like(x))
 
     def cond(s):
         return (s[0] < max_iter) & jnp.any(s[3] > tol2)
 
     def body(s):
-        it, x, y, e2, det, step = s
+        it, x, y, e2, step = s
         u, v, a, b, c, d = _value_and_jacobian(dist, x, y)
         sx, sy = _solve2(a, b, c, d, u - xd, v - yd)
         xt, yt = x - step * sx, y - step * sy
-        ut, vt, at, bt, ct, dt = _value_and_jacobian(dist, xt, yt)
+        ut, vt, _, _, _, _ = _value_and_jacobian(dist, xt, yt)
         e2t = _px_err2(K, ut - xd, vt - yd)
-        # The first evaluation of a restarted point (e2 = inf) must be taken to get a finite e2.
+        # A restarted point (e2 = inf) first takes the residual at its starting point.
         e2_now = jnp.where(jnp.isinf(e2), _px_err2(K, u - xd, v - yd), e2)
         acc = (e2t < e2_now) & jnp.isfinite(e2t)
-        w = lambda new, old: jnp.where(acc, new, old)
         step = jnp.where(acc, jnp.minimum(1.0, 2.0 * step), 0.5 * step)
-        return (it + 1, w(xt, x), w(yt, y), w(e2t, e2_now), w(at * dt - bt * ct, a * d - b * c),
+        return (it + 1, jnp.where(acc, xt, x), jnp.where(acc, yt, y), jnp.where(acc, e2t, e2_now),
                 step)
 
-    s = lax.while_loop(cond, body, state)
-    return s[1], s[2], s[3], s[4]
+    _, x, y, _, _ = lax.while_loop(cond, body, state)
+    return _accept(dist, K, xd, yd, x, y, tol2, r_fold2)
 
 
 def fold_radius(dist: AbstractDistortion, grid: int = 2048, bisections: int = 50):
@@ -141,17 +156,20 @@ def _implicit(x_star, dist, xd):
 def _implicit_jvp(primals, tangents):
     x_star, dist, xd = primals
     _, t_dist, t_xd = tangents
-    # D(x*(theta, x_d); theta) = x_d  =>  J dx* = dx_d - (dD/dtheta) dtheta
-    rx = jnp.zeros_like(x_star[..., 0]) if t_xd is None else t_xd[..., 0]
-    ry = jnp.zeros_like(x_star[..., 1]) if t_xd is None else t_xd[..., 1]
-    x, y = x_star[..., 0], x_star[..., 1]
+    # D(x*(theta, x_d); theta) = x_d  =>  J dx* = dx_d - (dD/dtheta) dtheta. Unconverged points (NaN)
+    # get a zero tangent, computed at a finite stand-in so that no NaN leaks into reverse mode.
+    ok = jnp.isfinite(x_star[..., 0])
+    x = jnp.where(ok, x_star[..., 0], xd[..., 0])
+    y = jnp.where(ok, x_star[..., 1], xd[..., 1])
+    rx = jnp.zeros_like(x) if t_xd is None else t_xd[..., 0]
+    ry = jnp.zeros_like(x) if t_xd is None else t_xd[..., 1]
     if t_dist is not None:
         _, (dtx, dty) = eqx.filter_jvp(lambda m: m.distort_xy(x, y), (dist,), (t_dist,))
         if dtx is not None:  # None when no coefficient of the model is being differentiated
             rx, ry = rx - dtx, ry - dty
     _, _, a, b, c, d = _value_and_jacobian(dist, x, y)
     dx, dy = _solve2(a, b, c, d, rx, ry)
-    return x_star, jnp.stack([dx, dy], axis=-1)
+    return x_star, jnp.where(ok[..., None], jnp.stack([dx, dy], axis=-1), 0.0)
 
 
 def undistort_normalized(
@@ -174,20 +192,14 @@ def undistort_normalized(
     sg = lax.stop_gradient
     d0, K0, xd0 = sg(dist), sg(K), sg(xd)
     xdx, xdy = xd0[..., 0], xd0[..., 1]
-    z = _fast_newton(d0, K0, xdx, xdy, fast_steps)
-    x, y = jnp.real(z), jnp.imag(z)
-    w = _residual_and_det(d0, K0, xdx, xdy, x, y)
-    e2, det = jnp.real(w), jnp.imag(w)
+    r_fold = fold_radius(d0)
+    r_fold2 = r_fold * r_fold
+    sane = jnp.isfinite(K0.fx) & jnp.isfinite(K0.fy)  # a runtime predicate XLA cannot fold away
+    z = _fenced(sane, lambda: _fast_newton(d0, K0, xdx, xdy, fast_steps, tol2, r_fold2))
     # lax.cond, not just the while_loop's own test: a while_loop copies its whole state even when it
     # runs zero times, which would double the cost of the common all-converged case.
-    x, y, e2, det = lax.cond(
-        jnp.all(e2 <= tol2),
-        lambda: (x, y, e2, det),
-        lambda: _damped_newton(d0, K0, xdx, xdy, x, y, e2, det, tol2, max_iter),
-    )
-    r_fold = fold_radius(d0)
-    ok = (e2 <= tol2) & (det > 0) & (x * x + y * y < r_fold * r_fold)
-    ok = ok & jnp.isfinite(x) & jnp.isfinite(y)
-    x_safe = jnp.where(ok[..., None], jnp.stack([x, y], axis=-1), xd0)
-    x_out = _implicit(x_safe, dist, xd)
-    return jnp.where(ok[..., None], x_out, jnp.nan), ok
+    z = lax.cond(jnp.any(jnp.isnan(jnp.real(z))),
+                 lambda z: _damped_newton(d0, K0, xdx, xdy, z, tol2, r_fold2, max_iter),
+                 lambda z: z, z)
+    x_star = jnp.stack([jnp.real(z), jnp.imag(z)], axis=-1)
+    return _implicit(x_star, dist, xd), jnp.isfinite(x_star[..., 0])

@@ -1,0 +1,560 @@
+"""Camera calibration from views of a planar target, mirroring `cv2.calibrateCamera`.
+
+`calibrate_camera` initialises by Zhang's closed form (`fitting.zhang`) and refines every parameter by
+the Schur-complement Levenberg-Marquardt of `fitting.lm` on the diffcam projection model
+(`diffcam.Camera`), in float64. OpenCV is never called to produce the answer.
+
+Parameter layout of the shared (intrinsic) block, fixed for each distortion model:
+`[fx, fy, cx, cy, skew, d_1 .. d_k]` with the distortion coefficients in OpenCV's order
+(`k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4, tau_x, tau_y`, cut to the model's count; fisheye:
+`k1 .. k4`). `fix=` is a mask on this block: fixed parameters get a zero step and stay at their initial
+value. With `fix=("aspect_ratio",)` the `fy` slot holds the fixed ratio `fy / fx` instead. Each view's
+pose is `[rvec, tvec]` (object -> camera, OpenCV's convention).
+
+Reported numbers follow OpenCV's definitions: `rms = sqrt(sum_points |e|^2 / n_points)` (the value
+`cv2.calibrateCamera` returns), per-view errors `sqrt(sum_view |e|^2 / n_view)`, and the 1-sigma standard
+deviations `sqrt(diag(sigma^2 (J^T J)^-1))` over the free parameters with
+`sigma^2 = SSE / (2 N - n_free)` (`cv2.calibrateCameraExtended`), intrinsics in the order
+`(fx, fy, cx, cy, k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4, tau_x, tau_y)`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from diffcam._custom_types import Array, Float
+from diffcam.camera import Camera
+from diffcam.distortion import FisheyeDistortion, NoDistortion, OpenCVDistortion
+from diffcam.pinhole import Intrinsics
+
+from . import lm, zhang
+
+DISTORTIONS = {
+    "none": ("opencv", 0),
+    "opencv4": ("opencv", 4),
+    "opencv5": ("opencv", 5),
+    "opencv8": ("opencv", 8),
+    "opencv12": ("opencv", 12),
+    "opencv14": ("opencv", 14),
+    "fisheye": ("fisheye", 4),
+}
+OPENCV_NAMES = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4", "tau_x",
+                "tau_y")
+FISHEYE_NAMES = ("k1", "k2", "k3", "k4")
+INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "skew")
+FIX_GROUPS = {
+    "focal_length": ("fx", "fy"),
+    "principal_point": ("cx", "cy"),
+    "tangential": ("p1", "p2"),
+    "radial": ("k1", "k2", "k3", "k4", "k5", "k6"),
+    "rational": ("k4", "k5", "k6"),
+    "prism": ("s1", "s2", "s3", "s4"),
+    "tilt": ("tau_x", "tau_y"),
+}
+LOSSES = lm.LOSSES
+
+
+# ----------------------------------------------------------------------------------------------
+# The projection model as a hashable callable (a static argument of the compiled solver)
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraModel:
+    """Maps the shared parameter vector to a `diffcam.Camera` and projects a view's points."""
+
+    model: str  # "opencv" or "fisheye"
+    nd: int
+
+    @property
+    def n(self) -> int:
+        return 5 + self.nd
+
+    def camera(self, a, tie=0.0) -> Camera:
+        # `tie` (data, not a static flag, so that fixing the aspect ratio does not recompile): the
+        # fy slot holds fy / fx.
+        fy = jnp.where(tie > 0, a[0] * a[1], a[1])
+        intr = Intrinsics(fx=a[0], fy=fy, cx=a[2], cy=a[3], skew=a[4])
+        d = a[5:5 + self.nd]
+        if self.model == "fisheye":
+            dist = FisheyeDistortion(coeffs=d)
+        elif self.nd == 0:
+            dist = NoDistortion()
+        else:
+            dist = OpenCVDistortion(coeffs=jnp.pad(d, (0, 14 - self.nd)), count=self.nd)
+        return Camera(intr, dist)
+
+    def project(self, a, pose, X, tie=0.0):
+        return self.camera(a, tie).project(rotate(pose[:3], X) + pose[3:])[0]
+
+    def __call__(self, a, pose, data):
+        X, uv, tie = data
+        return self.project(a, pose, X, tie) - uv
+
+
+def rotate(rvec: Float[Array, "3"], X: Float[Array, "N 3"]) -> Float[Array, "N 3"]:
+    """`R(rvec) @ X` by Rodrigues' formula `X + a (r x X) + b r x (r x X)`.
+
+    Equal to `diffcam.rotation.rodrigues(rvec) @ X`; written out because jaxlie's quaternion route
+    compiles to a graph several times larger inside the solver's Jacobian, and compile time is part of
+    the first calibration. `a = sin(t)/t`, `b = (1 - cos t)/t^2` use their Taylor series near t = 0
+    (double where, so that the forward-mode derivative at rvec = 0 is exact and finite).
+    """
+    t2 = rvec @ rvec
+    small = t2 < 1e-12
+    t2s = jnp.where(small, 1.0, t2)
+    t = jnp.sqrt(t2s)
+    a = jnp.where(small, 1.0 - t2 / 6.0, jnp.sin(t) / t)
+    b = jnp.where(small, 0.5 - t2 / 24.0, (1.0 - jnp.cos(t)) / t2s)
+    c = jnp.cross(rvec, X)
+    return X + a * c + b * jnp.cross(rvec, c)
+
+
+def parameter_names(distortion: str) -> tuple[str, ...]:
+    model, nd = DISTORTIONS[distortion]
+    return INTRINSIC_NAMES + (FISHEYE_NAMES if model == "fisheye" else OPENCV_NAMES[:nd])
+
+
+def _layout(distortion: str, fix, free):
+    if distortion not in DISTORTIONS:
+        raise ValueError(f"distortion must be one of {tuple(DISTORTIONS)}, got {distortion!r}")
+    model, nd = DISTORTIONS[distortion]
+    names = parameter_names(distortion)
+    if isinstance(fix, str):
+        fix = (fix,)
+    if isinstance(free, str):
+        free = (free,)
+    for f in free:
+        if f != "skew":
+            raise ValueError(f"free= only accepts 'skew' (everything else is free unless fixed), "
+                             f"got {f!r}")
+    valid = set(INTRINSIC_NAMES) | set(OPENCV_NAMES) | set(FISHEYE_NAMES) | set(FIX_GROUPS) | {
+        "aspect_ratio", "distortion"}
+    fixed = set()
+    if "skew" not in free:
+        fixed.add("skew")
+    tie = False
+    for f in fix:
+        if f not in valid:
+            raise ValueError(f"unknown parameter {f!r} in fix=; valid names: {sorted(valid)}")
+        if f == "aspect_ratio":
+            tie = True
+            fixed.add("fy")
+        elif f == "distortion":
+            fixed.update(names[5:])
+        else:
+            fixed.update(FIX_GROUPS.get(f, (f,)))
+    if tie and "skew" in free:
+        raise ValueError("fix=('aspect_ratio',) with free skew is not supported")
+    # A name not in this model (k3 for opencv4, say) is ignored, as OpenCV ignores CALIB_FIX_K3.
+    mask = np.array([0.0 if nm in fixed else 1.0 for nm in names])
+    return CameraModel(model, nd), names, mask, fixed, tie
+
+
+# ----------------------------------------------------------------------------------------------
+# Input checks
+
+
+def _as_views(points, name, dim):
+    if isinstance(points, np.ndarray) and points.ndim == 2:
+        points = [points]
+    try:
+        views = [np.asarray(p, dtype=float) for p in points]
+    except (TypeError, ValueError) as e:
+        raise TypeError(f"{name} must be a sequence of (N, {dim}) arrays, one per view") from e
+    out = []
+    for i, p in enumerate(views):
+        if p.ndim == 3 and p.shape[1] == 1:
+            p = p[:, 0]
+        if p.ndim != 2 or p.shape[1] != dim:
+            raise ValueError(f"{name}[{i}] must have shape (N, {dim}) or (N, 1, {dim}), got "
+                             f"{p.shape}")
+        if not np.all(np.isfinite(p)):
+            bad = np.flatnonzero(~np.all(np.isfinite(p), axis=1))
+            raise ValueError(f"{name}[{i}] contains non-finite values (NaN or inf) at points "
+                             f"{bad.tolist()[:10]}")
+        out.append(p)
+    return out
+
+
+def check_views(object_points, image_points, name="image_points"):
+    obj = _as_views(object_points, "object_points", 3)
+    img = _as_views(image_points, name, 2)
+    if len(obj) != len(img):
+        raise ValueError(f"object_points has {len(obj)} views but {name} has {len(img)}")
+    if len(obj) == 0:
+        raise ValueError("no views given")
+    for i, (o, p) in enumerate(zip(obj, img)):
+        if len(o) != len(p):
+            raise ValueError(f"view {i}: {len(o)} object points but {len(p)} image points")
+        if len(o) < 4:
+            raise ValueError(f"view {i}: {len(o)} points; each view needs at least 4")
+    return obj, img
+
+
+def _image_size(image_size):
+    try:
+        w, h = (int(s) for s in image_size)
+    except (TypeError, ValueError) as e:
+        raise TypeError(f"image_size must be (width, height), got {image_size!r}") from e
+    if w <= 0 or h <= 0:
+        raise ValueError(f"image_size must be (width, height) with positive sizes, got {image_size}")
+    return w, h
+
+
+def pad_views(obj, img):
+    """Stack views to `(V, P, .)` with P the largest count; padding repeats the first point, weight 0."""
+    P = max(len(o) for o in obj)
+    V = len(obj)
+    X = np.zeros((V, P, 3))
+    uv = np.zeros((V, P, 2))
+    w = np.zeros((V, P))
+    for i, (o, p) in enumerate(zip(obj, img)):
+        n = len(o)
+        X[i, :n], uv[i, :n], w[i, :n] = o, p, 1.0
+        X[i, n:], uv[i, n:] = o[0], p[0]
+    return X, uv, w
+
+
+# ----------------------------------------------------------------------------------------------
+# Result
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class CalibrationResult:
+    """What `calibrate_camera` returns (numpy arrays, OpenCV layouts).
+
+    - `rms`: OpenCV's RMS re-projection error (px) over the points used.
+    - `camera_matrix` (3x3), `dist_coeffs` (OpenCV order, the model's count), `rvecs`, `tvecs` (V x 3).
+    - `per_view_errors` (V,): per-view RMS (px).
+    - `std_intrinsics`: 1-sigma in OpenCV's calibrateCameraExtended order (18 values; fisheye: 8,
+      `fx, fy, cx, cy, k1..k4`); fixed parameters have 0. `std_skew`: the skew's (0 if fixed).
+    - `std_extrinsics` (V x 6): 1-sigma of `[rvec, tvec]` per view.
+    - `covariance`: covariance of the shared block (`param_names` order, fixed rows/columns 0);
+      `full_covariance()` gives the covariance of every parameter (shared block, then the poses).
+    - `sigma`: the estimated per-coordinate noise (px).
+    - `converged`, `reason`, `iterations`: the solver's verdict and stop reason.
+    - `residuals`: per view `(n_i, 2)` projected minus observed; `inliers`: per view bool masks;
+      `rejected`: `(view, corner)` pairs removed by outlier rejection.
+    """
+
+    rms: float
+    camera_matrix: np.ndarray
+    dist_coeffs: np.ndarray
+    rvecs: np.ndarray
+    tvecs: np.ndarray
+    per_view_errors: np.ndarray
+    std_intrinsics: np.ndarray
+    std_skew: float
+    std_extrinsics: np.ndarray
+    covariance: np.ndarray
+    param_names: tuple
+    sigma: float
+    converged: bool
+    reason: str
+    iterations: int
+    image_size: tuple
+    distortion: str
+    loss: str
+    residuals: list
+    inliers: list
+    rejected: list
+    initial_camera_matrix: np.ndarray
+    init_method: str
+    _normal: tuple = dataclasses.field(repr=False, default=())
+
+    @property
+    def model(self) -> str:
+        return "fisheye" if self.distortion == "fisheye" else "opencv"
+
+    @property
+    def camera(self) -> Camera:
+        """The calibrated camera as a diffcam `Camera` pytree."""
+        from diffcam.projection import camera_from_opencv
+
+        return camera_from_opencv(self.camera_matrix, self.dist_coeffs, model=self.model)
+
+    def full_covariance(self) -> np.ndarray:
+        """Dense covariance of `[shared block, pose_1, ..., pose_V]` (fixed parameters: 0)."""
+        U, V, W, mask, s2 = self._normal
+        return _full_covariance(U, V, W, mask, s2)
+
+
+def _schur_cov(U, V, W, mask, s2):
+    """sigma^2 S^-1 on the free shared parameters, S the Schur complement of the pose blocks."""
+    free = mask > 0
+    Vinv = np.linalg.inv(V)
+    S = U - np.einsum("vip,vpq,vjq->ij", W, Vinv, W)
+    Sf = S[np.ix_(free, free)]
+    d = np.sqrt(np.abs(np.diag(Sf)))
+    d = np.where(d > 0, d, 1.0)
+    Sn = Sf / d[:, None] / d[None, :]
+    ev = np.linalg.eigvalsh(Sn) if free.any() else np.ones(1)
+    rcond = ev[0] / ev[-1] if ev[-1] > 0 else 0.0
+    cov = np.zeros_like(U)
+    if rcond > 0:
+        cov[np.ix_(free, free)] = s2 * np.linalg.inv(Sn) / d[:, None] / d[None, :]
+    return cov, rcond, Vinv
+
+
+def _full_covariance(U, V, W, mask, s2):
+    n, p, nv = U.shape[0], V.shape[-1], V.shape[0]
+    cov_a, _, Vinv = _schur_cov(U, V, W, mask, s2)
+    Wm = W * mask[None, :, None]
+    Sinv = cov_a / s2
+    out = np.zeros((n + p * nv, n + p * nv))
+    out[:n, :n] = Sinv
+    C = -np.einsum("ij,vjp,vpq->viq", Sinv, Wm, Vinv)  # (V, n, p)
+    out[:n, n:] = C.transpose(1, 0, 2).reshape(n, -1)
+    out[n:, :n] = out[:n, n:].T
+    G = np.einsum("vpq,viq->vpi", Vinv, Wm)  # V_i^-1 W_i^T
+    cross = np.einsum("vpi,ij,wqj->vpwq", G, Sinv, G)
+    for i in range(nv):
+        cross[i, :, i, :] += Vinv[i]
+    out[n:, n:] = cross.reshape(p * nv, p * nv)
+    return s2 * out
+
+
+def std_opencv_order(names, std_shared, tie_aspect, model):
+    """Map the shared-block sigmas to OpenCV's stdDeviationsIntrinsics layout."""
+    idx = {nm: i for i, nm in enumerate(names)}
+    out = np.zeros(8 if model == "fisheye" else 18)
+    out[0] = std_shared[idx["fx"]]
+    out[1] = std_shared[idx["fy"]]
+    out[2] = std_shared[idx["cx"]]
+    out[3] = std_shared[idx["cy"]]
+    out[4:4 + len(names) - 5] = std_shared[5:]
+    return out
+
+
+def _camera_matrix_from(a, tie):
+    fy = a[0] * a[1] if tie else a[1]
+    return np.array([[a[0], a[4], a[2]], [0.0, fy, a[3]], [0.0, 0.0, 1.0]])
+
+
+# ----------------------------------------------------------------------------------------------
+# Initialisation
+
+
+def _initial_shared(model: CameraModel, tie, fixed, obj, img, image_size, camera_matrix,
+                    dist_coeffs):
+    """Initial shared vector and poses: Zhang (or the fisheye guess), or the caller's camera."""
+    plane_xy, plane_T = zhang.plane_frames(obj)
+    w, h = image_size
+    if camera_matrix is not None:
+        K0 = np.asarray(camera_matrix, float).reshape(3, 3)
+        if not (np.all(np.isfinite(K0)) and K0[0, 0] > 0 and K0[1, 1] > 0):
+            raise ValueError(f"camera_matrix must be finite with positive focal lengths, got {K0}")
+        method = "given camera_matrix"
+    elif model.model == "fisheye":
+        K0 = zhang.fisheye_initial_matrix(image_size)
+        method = "fisheye standard guess (f = max(w, h) / pi, centred)"
+    else:
+        if {"fx", "fy"} <= fixed:
+            raise ValueError("fixing the focal length needs an initial camera_matrix")
+        pp = ((w - 1) / 2, (h - 1) / 2) if {"cx", "cy"} & fixed else None
+        ar = 1.0 if tie else None
+        H = zhang.homographies(plane_xy, img)
+        _check_tilt(H, plane_xy)
+        K0 = zhang.intrinsics_from_homographies(H, image_size, skew="skew" not in fixed,
+                                                principal_point=pp, aspect_ratio=ar)
+        if pp is None and not (0 <= K0[0, 2] <= w and 0 <= K0[1, 2] <= h):
+            # Zhang's principal point is the least stable part of the closed form; a wild one
+            # (few views, strong distortion) is replaced by the centre, as OpenCV initialises.
+            K0 = zhang.intrinsics_from_homographies(H, image_size, skew=False,
+                                                    principal_point=((w - 1) / 2, (h - 1) / 2))
+            method = "Zhang closed form (principal point at the centre)"
+        else:
+            method = "Zhang closed form"
+        if pp is not None:
+            K0[0, 2], K0[1, 2] = pp  # exactly, not through the normalisation round trip
+    if model.model == "fisheye":
+        und = [zhang.fisheye_undistort_guess(K0, p) for p in img]
+        H = zhang.homographies(plane_xy, und)
+    elif camera_matrix is not None:
+        H = zhang.homographies(plane_xy, img)
+    if (camera_matrix is not None or model.model == "fisheye") and not {"fx", "fy"} <= fixed:
+        _check_tilt(H, plane_xy)
+    poses = zhang.poses_from_homographies(K0, H, plane_T)
+    a0 = np.zeros(model.n)
+    a0[0] = K0[0, 0]
+    a0[1] = K0[1, 1] / K0[0, 0] if tie else K0[1, 1]
+    a0[2], a0[3] = K0[0, 2], K0[1, 2]
+    a0[4] = 0.0 if "skew" in fixed and camera_matrix is None else K0[0, 1]
+    if dist_coeffs is not None:
+        D = np.asarray(dist_coeffs, float).reshape(-1)
+        if not np.all(np.isfinite(D)):
+            raise ValueError(f"dist_coeffs contains non-finite values: {D}")
+        k = min(len(D), model.nd)
+        a0[5:5 + k] = D[:k]
+    return a0, poses, K0, method
+
+
+def _check_tilt(H, plane_xy):
+    tilt = zhang.board_tilt_ratio(H, plane_xy)
+    if np.max(tilt) < 2e-3:
+        raise zhang.DegenerateViewsError(
+            "degenerate views: every board is (nearly) parallel to the image plane (largest relative "
+            f"depth change across a board {np.max(tilt):.2g}); the focal length is then not "
+            "determined. Tilt the board (by 10-45 degrees) in several views")
+
+
+# ----------------------------------------------------------------------------------------------
+# Public API
+
+
+def calibrate_camera(
+    object_points,
+    image_points,
+    image_size,
+    *,
+    distortion: str = "opencv5",
+    fix=(),
+    free=(),
+    loss: str = "l2",
+    loss_scale: float = 1.0,
+    reject_outliers: float | None = None,
+    camera_matrix=None,
+    dist_coeffs=None,
+    max_iter: int = 200,
+    xtol: float = 1e-10,
+    ftol: float = 1e-12,
+    gtol: float = 1e-10,
+) -> CalibrationResult:
+    """Calibrate a camera from views of a planar target, like `cv2.calibrateCamera`.
+
+    **Arguments:**
+
+    - `object_points`: per view, `(N_i, 3)` target points (planar; a chessboard has `Z = 0`).
+    - `image_points`: per view, `(N_i, 2)` detected pixels, in the same order. Views may differ in N_i.
+    - `image_size`: `(width, height)`.
+    - `distortion`: `"none"`, `"opencv4"`, `"opencv5"`, `"opencv8"`, `"opencv12"`, `"opencv14"` or
+      `"fisheye"`.
+    - `fix`: parameters held at their initial value: names (`fx`, `cx`, `k3`, `p1`, `tau_x`, ...) or
+      groups (`focal_length`, `principal_point`, `aspect_ratio`, `tangential`, `radial`, `rational`,
+      `prism`, `tilt`, `distortion`). Without `camera_matrix`, a fixed principal point is the image
+      centre `((w-1)/2, (h-1)/2)`, a fixed aspect ratio is 1 and fixed coefficients are 0 (OpenCV's
+      behaviour).
+    - `free`: `("skew",)` estimates the skew `K[0, 1]` (held at 0 otherwise).
+    - `loss`, `loss_scale`: `"l2"` (OpenCV's), or a robust `"huber"`, `"cauchy"`, `"soft_l1"`,
+      `"arctan"` on each corner's pixel-error norm, with `loss_scale` in pixels.
+    - `reject_outliers`: `k`: after solving, corners whose error norm exceeds `k` robust sigmas
+      (1.4826 * the median absolute coordinate error) are removed and the problem re-solved, until the
+      set is stable (at most 5 rounds).
+    - `camera_matrix`, `dist_coeffs`: an initial guess (OpenCV's CALIB_USE_INTRINSIC_GUESS).
+    - `max_iter`, `xtol`, `ftol`, `gtol`: the Levenberg-Marquardt stopping criteria.
+
+    **Returns:** a `CalibrationResult`. Raises `ValueError` (or its subclass
+    `fitting.zhang.DegenerateViewsError`) for bad or insufficient input; a solution the data do not
+    determine is returned with `converged=False` and the reason.
+    """
+    if loss not in LOSSES:
+        raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
+    if not (np.isfinite(loss_scale) and loss_scale > 0):
+        raise ValueError(f"loss_scale must be a positive number of pixels, got {loss_scale}")
+    if reject_outliers is not None and not reject_outliers > 0:
+        raise ValueError(f"reject_outliers must be a positive multiple of sigma, got "
+                         f"{reject_outliers}")
+    size = _image_size(image_size)
+    obj, img = check_views(object_points, image_points)
+    model, names, mask, fixed, tie = _layout(distortion, fix, free)
+    n_points = sum(len(o) for o in obj)
+    n_free = int(mask.sum()) + 6 * len(obj)
+    if 2 * n_points <= n_free:
+        raise ValueError(
+            f"too few points for the model: {n_points} points give {2 * n_points} equations for "
+            f"{n_free} free parameters ({int(mask.sum())} intrinsic + 6 per view); add views or "
+            "fix parameters")
+    a0, poses0, K0, method = _initial_shared(model, tie, fixed, obj, img, size, camera_matrix,
+                                             dist_coeffs)
+    X, uv, w = pad_views(obj, img)
+    with jax.enable_x64(True):  # float64 whatever the caller's setting
+        data = (jnp.asarray(X), jnp.asarray(uv), jnp.full(len(X), float(tie)))
+        solve = lambda a, p, w: jax.tree.map(np.asarray, lm.structured_lm(
+            model, a, p, data, w, mask=mask, loss=loss, loss_scale=loss_scale, max_iter=max_iter,
+            xtol=xtol, ftol=ftol, gtol=gtol))
+        sol = solve(a0, poses0, w)
+        rejected: list = []
+        if reject_outliers is not None:
+            for _ in range(5):
+                e = sol.residuals
+                en = np.linalg.norm(e, axis=-1)
+                used = w > 0
+                sig = 1.4826 * np.median(np.abs(e[used]))
+                out = used & (en > reject_outliers * max(sig, 1e-12))
+                if not out.any():
+                    break
+                w = np.where(out, 0.0, w)
+                rejected += [(int(i), int(j)) for i, j in zip(*np.nonzero(out))]
+                sol = solve(sol.shared, sol.views, w)
+            rejected.sort()
+    return _mono_result(model, tie, names, mask, sol, w, [len(o) for o in obj], size, distortion,
+                        loss, loss_scale, rejected, K0, method)
+
+
+def _drho_np(s, loss, c):
+    """rho'(s) of `lm.robust_rho` in numpy (the IRLS weight of each point at the solution)."""
+    c2 = c * c
+    if loss == "huber":
+        return np.where(s <= c2, 1.0, c / np.sqrt(np.maximum(s, c2)))
+    if loss == "cauchy":
+        return 1.0 / (1.0 + s / c2)
+    if loss == "soft_l1":
+        return 1.0 / np.sqrt(1.0 + s / c2)
+    if loss == "arctan":
+        return 1.0 / (1.0 + (s / c2) ** 2)
+    return np.ones_like(s)
+
+
+def _mono_result(model, tie, names, mask, sol, w, counts, size, distortion, loss, loss_scale,
+                 rejected, K0, method):
+    a = np.asarray(sol.shared)
+    poses = np.asarray(sol.views)
+    e = np.asarray(sol.residuals)
+    used = w > 0
+    sq = np.where(used, np.sum(e**2, -1), 0.0)
+    n_used = int(used.sum())
+    rms = float(np.sqrt(sq.sum() / n_used))
+    per_view = np.sqrt(sq.sum(1) / np.maximum(used.sum(1), 1))
+    wsq = float(np.sum(np.where(used, _drho_np(sq, loss, loss_scale) * sq, 0.0)))
+    n_par = int(mask.sum()) + poses.shape[0] * poses.shape[1]
+    dof = 2 * n_used - n_par
+    s2 = wsq / dof if dof > 0 else np.nan
+    U, V, W = (np.asarray(x) for x in (sol.U, sol.V, sol.W))
+    converged = int(sol.stop) in lm.CONVERGED_CODES
+    reason = lm.stop_message(sol.stop)
+    cov, rcond, Vinv = _schur_cov(U, V, W, mask, s2 if np.isfinite(s2) else 0.0)
+    if rcond < 1e-14:
+        converged = False
+        reason = ("not determined: the normal equations are singular (rcond "
+                  f"{rcond:.2g}); the views do not constrain every free parameter - tilt the board "
+                  "more, add views, or fix parameters")
+    if dof <= 0:
+        converged = False
+        reason = "not determined: no degrees of freedom left for the noise estimate"
+    std_a = np.sqrt(np.clip(np.diag(cov), 0, None))
+    if tie:
+        std_a[1] = a[1] * std_a[0]
+    if not np.all(np.isfinite(a)) or not np.all(np.isfinite(poses)):
+        converged = False
+        reason = "not converged: the solution is not finite"
+    # Per-view pose sigmas: diag of sigma^2 (V_i^-1 + V_i^-1 W_i^T S^-1 W_i V_i^-1).
+    Wm = W * mask[None, :, None]
+    G = np.einsum("vpq,viq->vpi", Vinv, Wm)
+    cov_p = s2 * Vinv + np.einsum("vpi,ij,vqj->vpq", G, cov, G)
+    std_ext = np.sqrt(np.clip(np.diagonal(cov_p, axis1=1, axis2=2), 0, None))
+    K = _camera_matrix_from(a, tie)
+    residuals = [e[i, :c] for i, c in enumerate(counts)]
+    inliers = [used[i, :c] for i, c in enumerate(counts)]
+    return CalibrationResult(
+        rms=rms, camera_matrix=K, dist_coeffs=a[5:].copy(), rvecs=poses[:, :3].copy(),
+        tvecs=poses[:, 3:].copy(), per_view_errors=per_view,
+        std_intrinsics=std_opencv_order(names, std_a, tie, model.model),
+        std_skew=float(std_a[4]), std_extrinsics=std_ext, covariance=cov, param_names=names,
+        sigma=float(np.sqrt(s2)) if s2 >= 0 else float("nan"), converged=converged, reason=reason,
+        iterations=int(sol.iterations), image_size=size, distortion=distortion, loss=loss,
+        residuals=residuals, inliers=inliers, rejected=rejected, initial_camera_matrix=K0,
+        init_method=method, _normal=(U, V, W, mask, s2))

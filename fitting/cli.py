@@ -1,0 +1,248 @@
+"""The `diffcam` command.
+
+    diffcam calibrate IMAGES... --pattern 9x6 --square 30 [-o camera.yaml] [--json] [--plot res.png]
+    diffcam calibrate-stereo --left IMAGES... --right IMAGES... --pattern 9x6 --square 30 [-o rig.yaml]
+
+Subcommands are registered in `COMMANDS` (name -> (add_arguments, run)); `main` dispatches through it,
+so another module adds a subcommand by adding an entry. The human summary goes to stdout, or to stderr
+with `--json`, whose single JSON object is then the only thing on stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+STD_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2",
+             "s3", "s4", "tau_x", "tau_y")
+FISHEYE_STD_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4")
+
+
+def _enable_cache():
+    """Persistent XLA compilation cache: later runs skip the solver's compilation."""
+    import jax
+
+    if os.environ.get("DIFFCAM_NO_CACHE"):
+        return
+    path = os.environ.get("DIFFCAM_CACHE_DIR",
+                          os.path.join(os.path.expanduser("~"), ".cache", "diffcam", "jax"))
+    try:
+        os.makedirs(path, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    except Exception:  # noqa: BLE001 - a cache is an optimisation; never fail the run for it
+        pass
+
+
+def _common(p: argparse.ArgumentParser):
+    p.add_argument("--pattern", required=True, help="inner corners WxH, e.g. 9x6")
+    p.add_argument("--square", required=True, type=float, help="square size (sets the units of T)")
+    p.add_argument("--window", type=int, default=5,
+                   help="cornerSubPix half window in px (Bouguet's wintx; default 5)")
+    p.add_argument("--distortion", default="opencv5",
+                   choices=["none", "opencv4", "opencv5", "opencv8", "opencv12", "opencv14",
+                            "fisheye"])
+    p.add_argument("--fix", nargs="+", default=[], metavar="NAME",
+                   help="parameters held fixed: k3, tangential, principal_point, aspect_ratio, ...")
+    p.add_argument("--free-skew", action="store_true", help="estimate the skew K[0,1]")
+    p.add_argument("--loss", default="l2", choices=["l2", "huber", "cauchy", "soft_l1", "arctan"])
+    p.add_argument("--loss-scale", type=float, default=1.0, help="robust loss scale (px)")
+    p.add_argument("-o", "--output", help="write OpenCV FileStorage YAML here")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+
+
+def _add_calibrate(p: argparse.ArgumentParser):
+    p.add_argument("images", nargs="+", help="image files, folders or glob patterns")
+    _common(p)
+    p.add_argument("--reject-outliers", type=float, metavar="K",
+                   help="remove corners beyond K robust sigmas and re-solve")
+    p.add_argument("--plot", help="save residual and per-view RMS plots here (needs matplotlib)")
+
+
+def _add_stereo(p: argparse.ArgumentParser):
+    p.add_argument("--left", nargs="+", required=True, help="left images (files, folders, globs)")
+    p.add_argument("--right", nargs="+", required=True, help="right images, same order")
+    _common(p)
+
+
+def _detect(images, args, out):
+    from .corners import find_chessboard_corners
+
+    progress = False if args.no_progress else None
+    det = find_chessboard_corners(images, args.pattern, window=args.window, progress=progress)
+    for path, why in det.skipped:
+        print(f"  skipped {path}: {why}", file=out)
+    return det
+
+
+def _fmt_std(names, values, std, out):
+    for nm, v, s in zip(names, values, std, strict=True):
+        print(f"  {nm:>6} = {v:12.6g}  ± {s:.3g} (1σ)", file=out)
+
+
+def _camera_lines(K, D, std, distortion, out, skew_std=0.0):
+    names = FISHEYE_STD_NAMES if distortion == "fisheye" else STD_NAMES
+    vals = [K[0, 0], K[1, 1], K[0, 2], K[1, 2], *D]
+    n = 4 + len(D)
+    _fmt_std(names[:n], vals, std[:n], out)
+    if K[0, 1] != 0 or skew_std:
+        print(f"  {'skew':>6} = {K[0, 1]:12.6g}  ± {skew_std:.3g} (1σ)", file=out)
+
+
+def _run_calibrate(args) -> int:
+    from .calibrate import calibrate_camera
+    from .corners import board_points, parse_pattern
+
+    out = sys.stderr if args.json else sys.stdout
+    pattern = parse_pattern(args.pattern)
+    det = _detect(args.images, args, out)
+    n = len(det.used)
+    print(f"diffcam calibrate: {n} of {n + len(det.skipped)} images with a {args.pattern} board, "
+          f"image {det.image_size[0]}x{det.image_size[1]}", file=out)
+    if n == 0:
+        print("error: no board found in any image (check --pattern: inner corners, WxH)",
+              file=sys.stderr)
+        return 2
+    obj = [board_points(pattern, args.square)] * n
+    res = calibrate_camera(obj, det.image_points, det.image_size, distortion=args.distortion,
+                           fix=tuple(args.fix), free=("skew",) if args.free_skew else (),
+                           loss=args.loss, loss_scale=args.loss_scale,
+                           reject_outliers=args.reject_outliers)
+    fixed = ", ".join(args.fix) if args.fix else "none"
+    print(f"model {args.distortion} (fixed: {fixed}), loss {args.loss}; init: {res.init_method}",
+          file=out)
+    status = "converged" if res.converged else "NOT CONVERGED"
+    print(f"rms {res.rms:.4f} px over {sum(int(i.sum()) for i in res.inliers)} corners; {status} "
+          f"({res.reason}; {res.iterations} iterations)", file=out)
+    _camera_lines(res.camera_matrix, res.dist_coeffs, res.std_intrinsics, args.distortion, out,
+                  res.std_skew)
+    worst = int(np.argmax(res.per_view_errors))
+    print(f"per-view rms {res.per_view_errors.min():.3f} .. {res.per_view_errors.max():.3f} px "
+          f"(worst: {os.path.basename(det.used[worst])})", file=out)
+    if res.rejected:
+        print(f"rejected {len(res.rejected)} corners as outliers", file=out)
+    if args.output:
+        from .io import write_camera_yaml
+
+        write_camera_yaml(args.output, res)
+        print(f"wrote {args.output}", file=out)
+    if args.plot:
+        from .plots import plot_residuals
+
+        plot_residuals(res, det.image_points, args.plot)
+        print(f"wrote {args.plot}", file=out)
+    if args.json:
+        obj = {
+            "rms": res.rms, "converged": res.converged, "reason": res.reason,
+            "camera_matrix": res.camera_matrix.tolist(), "dist_coeffs": res.dist_coeffs.tolist(),
+            "distortion": args.distortion, "std_intrinsics": res.std_intrinsics.tolist(),
+            "std_skew": res.std_skew, "per_view_errors": res.per_view_errors.tolist(),
+            "image_size": list(det.image_size), "views_used": det.used,
+            "views_skipped": [p for p, _ in det.skipped], "rvecs": res.rvecs.tolist(),
+            "tvecs": res.tvecs.tolist(), "rejected": res.rejected, "iterations": res.iterations,
+        }
+        print(json.dumps(obj))
+    return 0 if res.converged else 1
+
+
+def _run_stereo(args) -> int:
+    from .corners import board_points, parse_pattern
+    from .stereo_calibrate import stereo_calibrate
+
+    out = sys.stderr if args.json else sys.stdout
+    pattern = parse_pattern(args.pattern)
+    from .corners import expand_images
+
+    left, right = expand_images(args.left), expand_images(args.right)
+    if len(left) != len(right):
+        print(f"error: {len(left)} left images but {len(right)} right images", file=sys.stderr)
+        return 2
+    dl = _detect(left, args, out)
+    dr = _detect(right, args, out)
+    sl, sr = set(dl.used), set(dr.used)
+    pairs = [(a, b) for a, b in zip(left, right, strict=True) if a in sl and b in sr]
+    skipped = [(a, b) for a, b in zip(left, right, strict=True) if not (a in sl and b in sr)]
+    print(f"diffcam calibrate-stereo: {len(pairs)} of {len(left)} pairs with a {args.pattern} "
+          "board in both images", file=out)
+    if len(pairs) == 0:
+        print("error: no pair has the board in both images", file=sys.stderr)
+        return 2
+    il = [dl.image_points[dl.used.index(a)] for a, _ in pairs]
+    ir = [dr.image_points[dr.used.index(b)] for _, b in pairs]
+    obj = [board_points(pattern, args.square)] * len(pairs)
+    res = stereo_calibrate(obj, il, ir, dl.image_size, distortion=args.distortion,
+                           fix=tuple(args.fix), free=("skew",) if args.free_skew else (),
+                           loss=args.loss, loss_scale=args.loss_scale)
+    status = "converged" if res.converged else "NOT CONVERGED"
+    print(f"rms {res.rms:.4f} px (both cameras); {status} ({res.reason})", file=out)
+    print("left camera:", file=out)
+    _camera_lines(res.camera_matrix_left, res.dist_coeffs_left, res.std_intrinsics_left,
+                  args.distortion, out)
+    print("right camera:", file=out)
+    _camera_lines(res.camera_matrix_right, res.dist_coeffs_right, res.std_intrinsics_right,
+                  args.distortion, out)
+    print("rig (X_right = R X_left + T):", file=out)
+    _fmt_std(("om_x", "om_y", "om_z", "T_x", "T_y", "T_z"), [*res.om, *res.T],
+             [*res.std_om, *res.std_T], out)
+    print(f"baseline {np.linalg.norm(res.T):.4g} (units of --square)", file=out)
+    if args.output:
+        from .io import write_stereo_yaml
+
+        write_stereo_yaml(args.output, res)
+        print(f"wrote {args.output}", file=out)
+    if args.json:
+        obj = {
+            "rms": res.rms, "converged": res.converged, "reason": res.reason,
+            "camera_matrix_left": res.camera_matrix_left.tolist(),
+            "dist_coeffs_left": res.dist_coeffs_left.tolist(),
+            "camera_matrix_right": res.camera_matrix_right.tolist(),
+            "dist_coeffs_right": res.dist_coeffs_right.tolist(),
+            "std_intrinsics_left": res.std_intrinsics_left.tolist(),
+            "std_intrinsics_right": res.std_intrinsics_right.tolist(),
+            "R": res.R.tolist(), "T": res.T.tolist(), "om": res.om.tolist(),
+            "std_om": res.std_om.tolist(), "std_T": res.std_T.tolist(), "E": res.E.tolist(),
+            "F": res.F.tolist(), "per_view_errors": res.per_view_errors.tolist(),
+            "image_size": list(dl.image_size), "views_used": [list(p) for p in pairs],
+            "views_skipped": [list(p) for p in skipped],
+        }
+        print(json.dumps(obj))
+    return 0 if res.converged else 1
+
+
+COMMANDS = {
+    "calibrate": ("calibrate a camera from chessboard images", _add_calibrate, _run_calibrate),
+    "calibrate-stereo": ("calibrate a stereo rig from left/right chessboard images", _add_stereo,
+                         _run_stereo),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="diffcam", description="diffcam: camera calibration "
+                                     "and differentiable camera models")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (help_, add, _) in COMMANDS.items():
+        add(sub.add_parser(name, help=help_, description=help_))
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    _enable_cache()
+    try:
+        return COMMANDS[args.command][2](args)
+    except (ValueError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

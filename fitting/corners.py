@@ -1,0 +1,166 @@
+"""Chessboard corner detection from image files (OpenCV), and the board's object points.
+
+Detection is `cv2.findChessboardCornersSB` (the sector-based detector, robust to blur and lighting),
+refined by `cv2.cornerSubPix` with a `(2 window + 1)`-pixel search window: `window` is the half-size,
+the meaning of Bouguet's `wintx`/`winty` and of OpenCV's `winSize`. Images where the whole board is
+not found are skipped and listed, never half-used.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import glob
+import os
+import sys
+
+import numpy as np
+
+
+def board_points(pattern_size: tuple[int, int], square_size: float) -> np.ndarray:
+    """`(W*H, 3)` object points of a chessboard's inner corners, in OpenCV's detection order.
+
+    `pattern_size = (W, H)` inner corners per row and per column (OpenCV's patternSize); the points are
+    `(i * square, j * square, 0)` with i along a row, row-major, as in OpenCV's samples.
+    """
+    w, h = (int(x) for x in pattern_size)
+    if w < 2 or h < 2:
+        raise ValueError(f"pattern_size must be at least (2, 2) inner corners, got {pattern_size}")
+    if not square_size > 0:
+        raise ValueError(f"square_size must be positive, got {square_size}")
+    g = np.mgrid[0:w, 0:h].T.reshape(-1, 2).astype(float) * float(square_size)
+    return np.concatenate([g, np.zeros((len(g), 1))], axis=1)
+
+
+def parse_pattern(text: str) -> tuple[int, int]:
+    """`"9x6"` -> `(9, 6)`."""
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError as e:
+        raise ValueError(f"pattern must be WxH inner corners, like 9x6, got {text!r}") from e
+    return w, h
+
+
+def expand_images(images) -> list[str]:
+    """A glob pattern, a folder, a path, or a list of those -> sorted list of files."""
+    if isinstance(images, (str, os.PathLike)):
+        images = [images]
+    out: list[str] = []
+    for item in images:
+        item = os.fspath(item)
+        if os.path.isdir(item):
+            found = sorted(
+                os.path.join(item, f) for f in os.listdir(item)
+                if f.lower().endswith((".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".gif",
+                                       ".pgm", ".ppm")))
+        elif any(c in item for c in "*?["):
+            found = sorted(glob.glob(item))
+        else:
+            found = [item]
+        out.extend(found)
+    if not out:
+        raise ValueError(f"no images found in {images}")
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Detections:
+    """Corners found in a set of images.
+
+    - `image_points`: per used image, `(W*H, 2)` float64 pixels.
+    - `used`: the used images' paths, in the order of `image_points`.
+    - `skipped`: `(path, reason)` of the images without a (complete) board.
+    - `image_size`: `(width, height)` shared by the used images.
+    """
+
+    image_points: list
+    used: list
+    skipped: list
+    image_size: tuple
+    pattern_size: tuple
+
+
+def _progress(i, n, name, stream):
+    if stream is None:
+        return
+    width = 30
+    done = int(width * i / n)
+    stream.write(f"\r[{'#' * done}{'.' * (width - done)}] {i}/{n} {os.path.basename(name)[:40]:<40}")
+    if i == n:
+        stream.write("\n")
+    stream.flush()
+
+
+def _load_gray(path):
+    import cv2
+
+    img = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
+    if img is None:  # GIF and other formats cv2.imread may not read
+        cap = cv2.VideoCapture(path)
+        ok, frame = cap.read()
+        cap.release()
+        if ok:
+            img = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY) if frame.ndim == 3 else frame
+    return img
+
+
+def find_chessboard_corners(
+    images,
+    pattern_size: tuple[int, int],
+    *,
+    window: int = 5,
+    progress: bool | None = None,
+    detector: str = "sb",
+) -> Detections:
+    """Detect chessboard corners in image files.
+
+    **Arguments:**
+
+    - `images`: a glob pattern, a folder, a file, or a list of them.
+    - `pattern_size`: `(W, H)` inner corners (OpenCV's patternSize; `"9x6"` works too).
+    - `window`: `cornerSubPix` half window in pixels (search window `2 window + 1`); 0 skips refinement.
+    - `progress`: print a progress bar on stderr (default: when stderr is a terminal).
+    - `detector`: `"sb"` (`findChessboardCornersSB`) or `"classic"` (`findChessboardCorners`).
+
+    **Returns:** `Detections`. Images of a different size than the first used one are skipped.
+    """
+    import cv2
+
+    if isinstance(pattern_size, str):
+        pattern_size = parse_pattern(pattern_size)
+    pattern_size = tuple(int(x) for x in pattern_size)
+    files = expand_images(images)
+    stream = sys.stderr if (progress if progress is not None else sys.stderr.isatty()) else None
+    pts, used, skipped = [], [], []
+    size = None
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
+    for i, path in enumerate(files):
+        _progress(i, len(files), path, stream)
+        img = _load_gray(path)
+        if img is None:
+            skipped.append((path, "could not read the image"))
+            continue
+        hw = (img.shape[1], img.shape[0])
+        if size is not None and hw != size:
+            skipped.append((path, f"image size {hw} differs from {size}"))
+            continue
+        if detector == "sb":
+            ok, c = cv2.findChessboardCornersSB(img, pattern_size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
+        elif detector == "classic":
+            ok, c = cv2.findChessboardCorners(
+                img, pattern_size, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+        else:
+            raise ValueError(f"detector must be 'sb' or 'classic', got {detector!r}")
+        if not ok or c is None or len(c) != pattern_size[0] * pattern_size[1]:
+            skipped.append((path, "no complete board found"))
+            continue
+        c = c.astype(np.float32)
+        if window > 0:
+            c = cv2.cornerSubPix(img, c, (int(window), int(window)), (-1, -1), crit)
+        size = hw
+        pts.append(c.reshape(-1, 2).astype(float))
+        used.append(path)
+    _progress(len(files), len(files), "done", stream)
+    if size is None:
+        size = (0, 0)
+    return Detections(image_points=pts, used=used, skipped=skipped, image_size=size,
+                      pattern_size=pattern_size)

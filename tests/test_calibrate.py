@@ -1,0 +1,233 @@
+"""calibrate_camera: parity with cv2.calibrateCamera, real data (Bouguet, Zhang), bad input, robustness,
+honest sigmas."""
+
+import cv2
+import numpy as np
+import pytest
+from calib_helpers import (
+    K_TRUE,
+    SIZE,
+    TIGHT,
+    board,
+    bouguet_corners,
+    bouguet_reference,
+    f32,
+    synthetic_poses,
+    synthetic_views,
+    zhang_data,
+)
+
+from fitting.calibrate import calibrate_camera
+from fitting.zhang import (
+    DegenerateViewsError,
+    dlt_homographies,
+    intrinsics_from_homographies,
+    poses_from_homographies,
+)
+
+N_VIEWS = 13  # the Bouguet shape: every synthetic test reuses the solver compiled for it
+
+
+@pytest.fixture(scope="module")
+def views():
+    return synthetic_views(N_VIEWS, seed=0)
+
+
+def test_matches_opencv_rms_and_parameters(views):
+    obj, img = views
+    res = calibrate_camera(obj, img, SIZE)
+    rms, K, D, _, _, std, _, pve = cv2.calibrateCameraExtended(
+        f32(obj), f32(img), SIZE, None, None, criteria=TIGHT)
+    assert res.converged, res.reason
+    assert abs(res.rms - rms) <= 1e-6
+    np.testing.assert_allclose(res.camera_matrix, K, atol=1e-3)
+    np.testing.assert_allclose(res.dist_coeffs, D.ravel(), atol=1e-4)
+    np.testing.assert_allclose(res.per_view_errors, pve.ravel(), atol=1e-5)
+    np.testing.assert_allclose(res.std_intrinsics, std.ravel(), rtol=1e-3, atol=1e-9)
+    # The truth is within a few sigma.
+    assert abs(res.camera_matrix[0, 0] - K_TRUE[0, 0]) < 4 * res.std_intrinsics[0]
+
+
+@pytest.mark.parametrize("fix,flags", [
+    (("k3",), cv2.CALIB_FIX_K3),
+    (("k3", "tangential"), cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST),
+    (("principal_point",), cv2.CALIB_FIX_PRINCIPAL_POINT),
+    (("aspect_ratio", "k3"), cv2.CALIB_FIX_ASPECT_RATIO | cv2.CALIB_FIX_K3),
+])
+def test_fix_matches_opencv_flags(views, fix, flags):
+    obj, img = views
+    res = calibrate_camera(obj, img, SIZE, fix=fix)
+    K0 = np.eye(3)  # OpenCV takes the fixed aspect ratio from here, 1
+    rms, K, D, *_ = cv2.calibrateCamera(f32(obj), f32(img), SIZE, K0, None, flags=flags,
+                                        criteria=TIGHT)
+    assert res.converged, res.reason
+    assert abs(res.rms - rms) <= 1e-6
+    np.testing.assert_allclose(res.camera_matrix, K, atol=1e-2)
+    if "principal_point" in fix:
+        np.testing.assert_array_equal(res.camera_matrix[:2, 2], [(SIZE[0] - 1) / 2,
+                                                                 (SIZE[1] - 1) / 2])
+    if "aspect_ratio" in fix:
+        assert res.camera_matrix[0, 0] == pytest.approx(res.camera_matrix[1, 1], rel=1e-12)
+    if "k3" in fix:
+        assert res.dist_coeffs[4] == 0 and res.std_intrinsics[8] == 0
+
+
+def test_different_corner_counts_and_x64_independent(views):
+    obj, img = views
+    keep = [slice(None)] * N_VIEWS
+    keep[2] = slice(0, 40)
+    keep[5] = slice(10, 54)
+    o = [x[k] for x, k in zip(obj, keep, strict=True)]
+    i = [x[k] for x, k in zip(img, keep, strict=True)]
+    res = calibrate_camera(o, i, SIZE)
+    rms, *_ = cv2.calibrateCamera(f32(o), f32(i), SIZE, None, None, criteria=TIGHT)
+    assert abs(res.rms - rms) <= 1e-6
+    assert [len(r) for r in res.residuals] == [len(x) for x in o]
+
+
+def test_bouguet_left_right_within_published():
+    left, right, il, ir = bouguet_corners()
+    assert len(left.used) == 13 and len(right.used) == 13 and not left.skipped
+    ref = bouguet_reference()["individual_calibrations_loaded (Calib_Results_left/right.mat)"]
+    obj = [board()] * 13
+    for side, img in (("left", il), ("right", ir)):
+        res = calibrate_camera(obj, img, (640, 480), fix=("k3",))
+        rms, K, D, *_ = cv2.calibrateCamera(f32(obj), f32(img), (640, 480), None, None,
+                                            flags=cv2.CALIB_FIX_K3, criteria=TIGHT)
+        assert res.converged and abs(res.rms - rms) <= 1e-6
+        p = ref[side]
+        K = res.camera_matrix
+        got = np.r_[K[0, 0], K[1, 1], K[0, 2], K[1, 2], res.dist_coeffs[:4]]
+        want = np.r_[p["fc"], p["cc"], p["kc"][:4]]
+        pm = np.r_[p["fc_pm"], p["cc_pm"], p["kc_pm"][:4]]
+        assert np.all(np.abs(got - want) <= pm), (side, got - want, pm)
+        # Bouguet's +- are about 3 sigma: ours should be of the same size.
+        np.testing.assert_allclose(3 * res.std_intrinsics[:4], pm[:4], rtol=0.35)
+
+
+def test_zhang1998_published():
+    obj, img, ref = zhang_data()
+    res = calibrate_camera(obj, img, (640, 480), fix=("k3", "tangential"), free=("skew",))
+    assert res.converged, res.reason
+    K = res.camera_matrix
+    assert abs(K[0, 0] / ref["alpha"] - 1) < 1e-3
+    assert abs(K[1, 1] / ref["beta"] - 1) < 1e-3
+    assert abs(K[0, 2] - ref["u0"]) < 0.5 and abs(K[1, 2] - ref["v0"]) < 0.5
+    assert abs(res.dist_coeffs[0] - ref["k1"]) < 0.002
+    assert abs(res.dist_coeffs[1] - ref["k2"]) < 0.01
+    assert res.std_skew > 0
+
+
+def test_homographies_match_diffcam_and_zhang_recovers_truth():
+    import jax
+
+    from diffcam.homography import find_homography
+
+    obj, img = synthetic_views(5, seed=3, noise=0.0, D=np.zeros(5))
+    src = np.stack([o[:, :2] for o in obj])
+    dst = np.stack(img)
+    H = dlt_homographies(src, dst)
+    Hj = np.asarray(jax.jit(jax.vmap(find_homography))(src, dst))
+    np.testing.assert_allclose(H, Hj, rtol=1e-6, atol=1e-9)
+    K = intrinsics_from_homographies(H, SIZE, skew=True)
+    np.testing.assert_allclose(K, K_TRUE, atol=0.05)  # float32 rounding of the corners only
+    poses = poses_from_homographies(K_TRUE, H)
+    for (r, t), p in zip(synthetic_poses(5, seed=3, D=np.zeros(5)), poses, strict=True):
+        np.testing.assert_allclose(p[:3], r, atol=1e-4)
+        np.testing.assert_allclose(p[3:], t, rtol=1e-4)
+
+
+def test_bad_input():
+    obj, img = synthetic_views(3, seed=1)
+    with pytest.raises(ValueError, match="views"):
+        calibrate_camera(obj, img[:2], SIZE)
+    with pytest.raises(ValueError, match="object points but"):
+        calibrate_camera(obj, [img[0][:10], img[1], img[2]], SIZE)
+    bad = [x.copy() for x in img]
+    bad[1][3, 0] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        calibrate_camera(obj, bad, SIZE)
+    with pytest.raises(ValueError, match="distortion"):
+        calibrate_camera(obj, img, SIZE, distortion="brown")
+    with pytest.raises(ValueError, match="unknown parameter"):
+        calibrate_camera(obj, img, SIZE, fix=("k9",))
+    with pytest.raises(ValueError, match="too few|views"):
+        calibrate_camera(obj[:1], img[:1], SIZE, distortion="opencv14")
+    with pytest.raises(ValueError, match="views"):
+        calibrate_camera(obj[:1], img[:1], SIZE)  # Zhang needs >= 2 views (zero skew)
+    with pytest.raises(ValueError, match="image_size"):
+        calibrate_camera(obj, img, (0, 480))
+
+
+def test_degenerate_parallel_boards():
+    # Every board parallel to the image plane (rotations about the optical axis only): the focal
+    # length trades against the distance. Without distortion the closed form sees it and raises; with
+    # distortion (which mimics perspective in the homographies) the solver flags the singular system.
+    poses = [(np.array([0.0, 0.0, a]), np.array([-120.0 + 5 * i, -75.0 + 2 * i, 600.0 + 20 * i]))
+             for i, a in enumerate(np.linspace(-0.5, 0.5, N_VIEWS))]
+    obj, img = synthetic_views(N_VIEWS, poses=poses, noise=0.1, D=np.zeros(5))
+    with pytest.raises(DegenerateViewsError, match="parallel"):
+        calibrate_camera(obj, img, SIZE)
+    for seed in (0, 1):
+        obj, img = synthetic_views(N_VIEWS, seed=seed, poses=poses, noise=0.1)
+        try:
+            res = calibrate_camera(obj, img, SIZE)
+        except DegenerateViewsError as e:
+            assert "parallel" in str(e)
+        else:
+            assert not res.converged and "singular" in res.reason
+
+
+def test_robust_loss_and_outlier_rejection(views):
+    obj, img = views
+    rng = np.random.default_rng(7)
+    bad = [x.copy() for x in img]
+    flat = [(v, j) for v in range(N_VIEWS) for j in range(len(img[v]))]
+    pick = rng.choice(len(flat), size=int(0.05 * len(flat)), replace=False)
+    for k in pick:
+        v, j = flat[k]
+        ang = rng.uniform(0, 2 * np.pi)
+        bad[v][j] += 20.0 * np.array([np.cos(ang), np.sin(ang)])
+    # 13 views at 0.2 px noise give sigma(fx) ~ 1.6 px, so the yardstick is the estimate from the
+    # clean corners: the robust fit must land within 0.5 px of it, OpenCV's L2 fit does not.
+    clean = calibrate_camera(obj, img, SIZE)
+    fx = clean.camera_matrix[0, 0]
+    res_cv = cv2.calibrateCamera(f32(obj), f32(bad), SIZE, None, None, criteria=TIGHT)
+    err_cv = abs(res_cv[1][0, 0] - fx)
+    res = calibrate_camera(obj, bad, SIZE, loss="huber", loss_scale=1.0)
+    err = abs(res.camera_matrix[0, 0] - fx)
+    print(f"fx vs clean-data fit: huber {err:.3f} px, OpenCV {err_cv:.3f} px")
+    assert res.converged and err < 0.5 and err_cv > 1.0
+    rej = calibrate_camera(obj, bad, SIZE, reject_outliers=5.0)
+    truth = {flat[k] for k in pick}
+    assert truth <= set(rej.rejected)
+    assert len(set(rej.rejected) - truth) <= 0.01 * len(flat)
+    # Dropping 5 % of the corners moves the estimate by a fraction of its sigma.
+    assert abs(rej.camera_matrix[0, 0] - fx) < rej.std_intrinsics[0]
+    assert not rej.inliers[flat[pick[0]][0]][flat[pick[0]][1]]
+    assert abs(rej.rms - clean.rms) < 0.05
+
+
+def test_monte_carlo_sigma_is_honest():
+    # 100 noise draws on fixed poses; the empirical spread must match the reported 1-sigma.
+    poses = synthetic_poses(N_VIEWS, seed=11)
+    est, std = [], []
+    for k in range(100):
+        obj, img = synthetic_views(N_VIEWS, seed=100 + k, noise=0.3, poses=poses)
+        r = calibrate_camera(obj, img, SIZE)
+        est.append([r.camera_matrix[0, 0], r.camera_matrix[0, 2], r.dist_coeffs[0]])
+        std.append(r.std_intrinsics[[0, 2, 4]])
+    ratio = np.std(est, axis=0, ddof=1) / np.mean(std, axis=0)
+    print("empirical / reported sigma (fx, cx, k1):", ratio)
+    assert np.all((ratio > 0.8) & (ratio < 1.25)), ratio
+
+
+def test_float32_caller_setting_still_float64(views):
+    import jax
+
+    obj, img = views
+    with jax.enable_x64(False):
+        res = calibrate_camera(obj, img, SIZE)
+    ref = calibrate_camera(obj, img, SIZE)
+    assert res.rms == pytest.approx(ref.rms, abs=1e-12)
+    assert res.camera_matrix.dtype == np.float64

@@ -1,0 +1,62 @@
+"""The `diffcam` command on the bundled Bouguet images (in-process, so the solver compiles once)."""
+
+import json
+import os
+
+import cv2
+import numpy as np
+import pytest
+from calib_helpers import BOUGUET, bouguet_reference
+
+from fitting.cli import COMMANDS, main
+
+
+@pytest.fixture(autouse=True)
+def _no_persistent_cache(monkeypatch):
+    monkeypatch.setenv("DIFFCAM_NO_CACHE", "1")  # tests must not write to the user's cache
+
+
+def test_calibrate_bundled_images_json_yaml_plot(tmp_path, capsys):
+    out = str(tmp_path / "camera.yaml")
+    plot = str(tmp_path / "res.png")
+    rc = main(["calibrate", os.path.join(BOUGUET, "left*.jpg"), "--pattern", "9x6", "--square",
+               "30", "--window", "7", "--fix", "k3", "-o", out, "--json", "--plot", plot,
+               "--no-progress"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    obj = json.loads(captured.out)  # stdout is exactly one JSON object
+    for key in ("rms", "camera_matrix", "dist_coeffs", "std_intrinsics", "per_view_errors",
+                "image_size", "views_used", "views_skipped"):
+        assert key in obj
+    assert len(obj["views_used"]) == 13 and obj["views_skipped"] == []
+    assert "rms" in captured.err and "fx" in captured.err  # the human summary went to stderr
+    ref = bouguet_reference()["individual_calibrations_loaded (Calib_Results_left/right.mat)"]
+    K = np.array(obj["camera_matrix"])
+    assert abs(K[0, 0] - ref["left"]["fc"][0]) <= ref["left"]["fc_pm"][0]
+    fs = cv2.FileStorage(out, cv2.FILE_STORAGE_READ)
+    np.testing.assert_allclose(fs.getNode("camera_matrix").mat(), K)
+    fs.release()
+    assert os.path.getsize(plot) > 10_000
+
+
+def test_bad_arguments(tmp_path, capsys):
+    assert main(["calibrate", str(tmp_path / "none*.png"), "--pattern", "9x6", "--square",
+                 "30"]) == 2
+    assert "no images" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["calibrate", "x.png", "--square", "30"])  # --pattern is required
+    assert main([]) == 2
+    assert set(COMMANDS) >= {"calibrate", "calibrate-stereo"}
+
+
+def test_calibrate_stereo_json(capsys):
+    rc = main(["calibrate-stereo", "--left", os.path.join(BOUGUET, "left*.jpg"), "--right",
+               os.path.join(BOUGUET, "right*.jpg"), "--pattern", "9x6", "--square", "30",
+               "--window", "7", "--fix", "k3", "--json", "--no-progress"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    obj = json.loads(captured.out)
+    g = bouguet_reference()["after_global_stereo_optimisation (7 iterations)"]
+    assert np.all(np.abs(np.array(obj["T"]) - g["T_mm"]) <= g["T_pm"])
+    for key in ("camera_matrix_left", "camera_matrix_right", "dist_coeffs_left", "R", "E", "F"):
+        assert key in obj
