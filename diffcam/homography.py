@@ -13,12 +13,17 @@ import jax.numpy as jnp
 from ._custom_types import Array, Float
 
 
-def _normalizer(p: Float[Array, "N 2"]) -> Float[Array, "3 3"]:
+def _normalizer(p: Float[Array, "N 2"], inverse: bool = False) -> Float[Array, "3 3"]:
+    """Hartley's similarity `T` (or its closed-form inverse: cheaper to compile than `inv`)."""
     c = jnp.mean(p, axis=0)
     d = jnp.mean(jnp.linalg.norm(p - c, axis=-1))
     s = jnp.sqrt(2.0) / jnp.where(d > 0, d, 1.0)
     z = jnp.zeros_like(s)
     o = jnp.ones_like(s)
+    if inverse:
+        return jnp.stack(
+            [jnp.stack([1 / s, z, c[0]]), jnp.stack([z, 1 / s, c[1]]), jnp.stack([z, z, o])]
+        )
     return jnp.stack(
         [jnp.stack([s, z, -s * c[0]]), jnp.stack([z, s, -s * c[1]]), jnp.stack([z, z, o])]
     )
@@ -54,5 +59,5 @@ def find_homography(src: Float[Array, "N 2"], dst: Float[Array, "N 2"]) -> Float
     # gradient is defined when the smallest eigenvalue is simple (points in general position).
     _, V = jnp.linalg.eigh(A.T @ A)
     Hn = V[:, 0].reshape(3, 3)
-    H = jnp.linalg.inv(Td) @ Hn @ Ts
+    H = _normalizer(dst, inverse=True) @ Hn @ Ts
     return H / H[2, 2]
