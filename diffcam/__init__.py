@@ -5,8 +5,11 @@ The front door uses OpenCV's names and layouts; the `eqx.Module` pytrees underne
 """
 
 from . import filters as filters
+from . import frames as frames
+from . import kinematics as kinematics
 from . import mono as mono
 from . import rotation as rotation
+from . import stereo_eval as stereo_eval
 from . import targets as targets
 from .camera import Camera as Camera
 from .distortion import AbstractDistortion as AbstractDistortion
@@ -16,6 +19,7 @@ from .distortion import OpenCVDistortion as OpenCVDistortion
 from .distortion import make_distortion as make_distortion
 from .homography import apply_homography as apply_homography
 from .homography import find_homography as find_homography
+from .matching import disparity as disparity
 from .mono import ground_plane_range as ground_plane_range
 from .mono import height_range as height_range
 from .mono import known_size_range as known_size_range
@@ -32,6 +36,12 @@ from .rotation import pose_matrix as pose_matrix
 from .rotation import rodrigues as rodrigues
 from .rotation import rvec_from_matrix as rvec_from_matrix
 from .rotation import transform_points as transform_points
+from .stereo import depth_from_disparity as depth_from_disparity
+from .stereo import depth_sigma as depth_sigma
+from .stereo import disparity_from_depth as disparity_from_depth
+from .stereo import reproject_image_to_3d as reproject_image_to_3d
+from .stereo import stereo_rectify as stereo_rectify
+from .stereo import triangulate_points as triangulate_points
 from .targets import bbox_measurements as bbox_measurements
 from .targets import hsv_mask as hsv_mask
 from .targets import mask_measurements as mask_measurements

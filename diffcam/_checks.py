@@ -17,6 +17,8 @@ def as_float_array(x, name: str) -> jax.Array:
     """Convert `x` to a floating JAX array (integers become the default float dtype)."""
     if x is None:
         raise ValueError(f"{name} must be given, got None")
+    if isinstance(x, (str, bytes)):
+        raise TypeError(f"{name} must be an array-like of numbers, got {type(x).__name__}")
     try:
         arr = jnp.asarray(x)
     except TypeError as e:

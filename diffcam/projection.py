@@ -254,7 +254,8 @@ def init_undistort_rectify_map(
     For each pixel `(u, v)` of the output image, `map_x[v, u], map_y[v, u]` is where to sample the
     distorted input image. `R` (None: identity) rotates the rectified frame to the camera; the rectified
     pixels use `new_camera_matrix` (None: `camera_matrix`; note OpenCV instead centres the principal
-    point when it is empty). `image_size` is `(width, height)` of the output, as in OpenCV.
+    point when it is empty); a 3x4 projection matrix from `stereo_rectify` is accepted, as in OpenCV,
+    and its left 3x3 block used. `image_size` is `(width, height)` of the output, as in OpenCV.
 
     **Returns:** `(map_x, map_y)`, float32 arrays of shape `(height, width)` (OpenCV's `CV_32FC1`).
     """
@@ -269,6 +270,8 @@ def init_undistort_rectify_map(
         newK = K
     else:
         newK = _checks.as_float_array(new_camera_matrix, "new_camera_matrix")
+        if newK.shape == (3, 4):
+            newK = newK[:, :3]
         _check_camera_matrix(newK, "new_camera_matrix")
     try:
         size = tuple(int(s) for s in image_size)

@@ -7,6 +7,10 @@ from .corners import find_chessboard_corners as find_chessboard_corners
 from .depth_curve import DepthCurve as DepthCurve
 from .depth_curve import cross_validate as cross_validate
 from .depth_curve import fit_depth_curve as fit_depth_curve
+from .hand_eye import HandEyeResult as HandEyeResult
+from .hand_eye import calibrate_hand_eye as calibrate_hand_eye
+from .ik import IKSolution as IKSolution
+from .ik import solve_ik as solve_ik
 from .io import read_camera_yaml as read_camera_yaml
 from .io import read_stereo_yaml as read_stereo_yaml
 from .io import write_camera_yaml as write_camera_yaml

@@ -1,0 +1,567 @@
+"""Calibrated two-view geometry: rectification, triangulation, disparity <-> depth.
+
+Conventions are OpenCV's. The rig maps left-camera points to the right camera,
+`X_right = R @ X_left + T`. Rectification (`stereo_rectify`, Bouguet's method as in
+`cv2.stereoRectify`) rotates both cameras by half the relative rotation each, then about the optical
+axis so that the baseline lies along the image x (or y) axis; the rectified cameras are
+`P1 = [K' | 0]`, `P2 = [K' | K' t]` with `t = (T_x', 0, 0)` and a common `K'` with `fx = fy`.
+Disparity is positive with `x_right = x_left - d`, so with a left-to-right baseline `T_x' < 0` and
+`z = f * B / d` with `B = -T_x'`, and `Q` maps `(x, y, d, 1)` to homogeneous 3-D points in the rectified
+left frame (`cv2.reprojectImageTo3D`).
+
+`stereo_rectify` reproduces OpenCV's numbers, including what OpenCV does not state: the principal
+points come from four image corners undistorted with 5 fixed-point iterations (`cv.undistortPoints`'s
+default) and rounded to float32, and the valid rectangles from 28 border points. Both are kept here so
+that the results agree to 1e-8 relative; neither changes the geometry (`R1`, `R2` are exact).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from . import _checks
+from ._custom_types import Array, Float
+from .rotation import rodrigues, rvec_from_matrix
+
+__all__ = [
+    "depth_from_disparity",
+    "depth_sigma",
+    "disparity_from_depth",
+    "reproject_image_to_3d",
+    "stereo_rectify",
+    "triangulate_points",
+]
+
+
+# --------------------------------------------------------------------------------------------------
+# input checks
+
+
+def _camera_matrix(K, name) -> jax.Array:
+    K = _checks.as_float_array(K, name)
+    _checks.check_shape(K, (3, 3), name)
+    return _checks.check_finite(K, name)
+
+
+def _dist12(D, name) -> jax.Array:
+    """OpenCV coefficients padded to 12 (k1 k2 p1 p2 k3 k4 k5 k6 s1 s2 s3 s4)."""
+    if D is None:
+        return jnp.zeros(12)
+    D = _checks.as_float_array(D, name).reshape(-1)
+    n = D.shape[0]
+    if n not in (0, 4, 5, 8, 12, 14):
+        raise ValueError(f"{name} must have 0, 4, 5, 8, 12 or 14 coefficients, got {n}")
+    D = _checks.check_finite(D, name)
+    if n == 14:
+        if _checks.is_concrete(D) and np.any(np.asarray(D[12:]) != 0):
+            raise ValueError(f"{name}: the tilted-sensor terms (tau_x, tau_y) are not supported")
+        D = D[:12]
+    return jnp.concatenate([D, jnp.zeros(12 - D.shape[0], D.dtype)])
+
+
+def _vec3(v, name) -> jax.Array:
+    v = _checks.as_float_array(v, name)
+    if v.size != 3:
+        raise ValueError(f"{name} must have 3 elements, got shape {tuple(v.shape)}")
+    return _checks.check_finite(v.reshape(3), name)
+
+
+# --------------------------------------------------------------------------------------------------
+# rectification
+
+
+def _cv_undistort(uv, K, D, RR, iters: int = 5):
+    """`cv.undistortPoints` as OpenCV computes it: fixed-point iterations, not converged.
+
+    This is kept only for parity in `stereo_rectify`, whose principal points and valid rectangles
+    OpenCV derives with its default of 5 iterations (`TermCriteria(COUNT, 5, 0.01)`); diffcam's own
+    `undistort_points` iterates to convergence.
+    """
+    u, v = uv[..., 0], uv[..., 1]
+    x = (u - K[0, 2]) * (1.0 / K[0, 0])
+    y = (v - K[1, 2]) * (1.0 / K[1, 1])
+    x0, y0 = x, y
+    k = D
+    stopped = jnp.zeros(x.shape, bool)
+    for _ in range(iters):
+        r2 = x * x + y * y
+        icdist = (1 + ((k[7] * r2 + k[6]) * r2 + k[5]) * r2) / (
+            1 + ((k[4] * r2 + k[1]) * r2 + k[0]) * r2)
+        # OpenCV gives up on a point whose radial factor turns negative (regression_14583) and
+        # returns its undistorted-by-nothing coordinates.
+        stopped = stopped | (icdist < 0)
+        dx = 2 * k[2] * x * y + k[3] * (r2 + 2 * x * x) + k[8] * r2 + k[9] * r2 * r2
+        dy = k[2] * (r2 + 2 * y * y) + 2 * k[3] * x * y + k[10] * r2 + k[11] * r2 * r2
+        x = jnp.where(stopped, x0, (x0 - dx) * icdist)
+        y = jnp.where(stopped, y0, (y0 - dy) * icdist)
+    xx = RR[0, 0] * x + RR[0, 1] * y + RR[0, 2]
+    yy = RR[1, 0] * x + RR[1, 1] * y + RR[1, 2]
+    ww = 1.0 / (RR[2, 0] * x + RR[2, 1] * y + RR[2, 2])
+    return jnp.stack([xx * ww, yy * ww], axis=-1)
+
+
+def _f32(x):
+    # OpenCV holds these intermediate points in CV_32F: round exactly where it does.
+    return x.astype(jnp.float32).astype(x.dtype)
+
+
+def _undistort_rectangles(K, D, R, P, size):
+    """Inner and outer rectangles `(x, y, w, h)` of the undistorted-rectified image outline.
+
+    As OpenCV 5's `getUndistortRectangles`: a 9x9 grid spanning `[0, w] x [0, h]` in float32, inner
+    rectangle from the outermost grid lines, outer from all points, held in float32.
+    """
+    w, h = size
+    n = 9
+    g = np.arange(n, dtype=np.float32)
+    gx = (g * np.float32(w) / np.float32(n - 1)).astype(np.float32)
+    gy = (g * np.float32(h) / np.float32(n - 1)).astype(np.float32)
+    pts = np.stack(np.meshgrid(gx, gy, indexing="xy"), -1).reshape(-1, 2)
+    p = _f32(_cv_undistort(jnp.asarray(pts, K.dtype), K, D, P[:, :3] @ R)).reshape(n, n, 2)
+    px, py = p[..., 0], p[..., 1]
+    ix0, ix1 = jnp.max(px[:, 0]), jnp.min(px[:, -1])
+    iy0, iy1 = jnp.max(py[0, :]), jnp.min(py[-1, :])
+    inner = (ix0, iy0, _f32(ix1 - ix0), _f32(iy1 - iy0))
+    ox0, ox1, oy0, oy1 = jnp.min(px), jnp.max(px), jnp.min(py), jnp.max(py)
+    outer = (ox0, oy0, _f32(ox1 - ox0), _f32(oy1 - oy0))
+    return inner, outer
+
+
+def _rect_and(x, y, w, h, W, H):
+    x1, y1 = jnp.maximum(x, 0), jnp.maximum(y, 0)
+    x2, y2 = jnp.minimum(x + w, W), jnp.minimum(y + h, H)
+    ww, hh = x2 - x1, y2 - y1
+    empty = (ww <= 0) | (hh <= 0)
+    z = jnp.zeros_like(x1)
+    return jnp.stack([jnp.where(empty, z, x1), jnp.where(empty, z, y1), jnp.where(empty, z, ww),
+                      jnp.where(empty, z, hh)])
+
+
+def _rectify(K1, D1, K2, D2, om, T, alpha, size, new_size, zero_disparity, idx: int):
+    dtype = K1.dtype
+    nx, ny = float(size[0]), float(size[1])
+    r_r = rodrigues(-0.5 * om)
+    t = r_r @ T
+    c = t[idx]
+    uu = jnp.zeros(3, dtype).at[idx].set(jnp.where(c > 0, 1.0, -1.0))
+    ww = jnp.cross(t, uu)
+    nt = jnp.linalg.norm(t)
+    nw = jnp.linalg.norm(ww)
+    nw_safe = jnp.where(nw > 0, nw, 1.0)
+    ww = jnp.where(nw > 0, ww * (jnp.arccos(jnp.clip(jnp.abs(c) / nt, -1.0, 1.0)) / nw_safe), ww)
+    wR = rodrigues(ww)
+    R1 = wR @ r_r.T
+    R2 = wR @ r_r
+    t = R2 @ T
+
+    ratio = (new_size[1] / size[1] / 2) if idx == 0 else (new_size[0] / size[0] / 2)
+    fc = (K1[idx ^ 1, idx ^ 1] + K2[idx ^ 1, idx ^ 1]) * ratio
+
+    corners = jnp.asarray([[0.0, 0.0], [nx - 1, 0.0], [0.0, ny - 1], [nx - 1, ny - 1]], dtype)
+    cc = []
+    for K, D, Rk in ((K1, D1, R1), (K2, D2, R2)):
+        xy = _f32(_cv_undistort(corners, K, D, jnp.eye(3, dtype=dtype)))
+        X = jnp.concatenate([xy, jnp.ones_like(xy[:, :1])], axis=1) @ Rk.T
+        uv = _f32(fc * X[:, :2] / X[:, 2:])
+        avg = jnp.mean(uv, axis=0)
+        cc.append(jnp.stack([(nx - 1) / 2 - avg[0], (ny - 1) / 2 - avg[1]]))
+    cc1, cc2 = cc
+    if zero_disparity:
+        m = 0.5 * (cc1 + cc2)
+        cc1 = cc2 = m
+    else:
+        other = idx ^ 1
+        m = 0.5 * (cc1[other] + cc2[other])
+        cc1 = cc1.at[other].set(m)
+        cc2 = cc2.at[other].set(m)
+
+    def pmat(f, ccx, ccy, tx):
+        P = jnp.zeros((3, 4), dtype)
+        P = P.at[0, 0].set(f).at[1, 1].set(f).at[0, 2].set(ccx).at[1, 2].set(ccy).at[2, 2].set(1.0)
+        return P.at[idx, 3].set(tx)
+
+    P1 = pmat(fc, cc1[0], cc1[1], 0.0)
+    P2 = pmat(fc, cc2[0], cc2[1], t[idx] * fc)
+    inner1, outer1 = _undistort_rectangles(K1, D1, R1, P1, size)
+    inner2, outer2 = _undistort_rectangles(K2, D2, R2, P2, size)
+
+    Wn, Hn = float(new_size[0]), float(new_size[1])
+    cx1_0, cy1_0, cx2_0, cy2_0 = cc1[0], cc1[1], cc2[0], cc2[1]
+    cx1, cy1 = Wn * cx1_0 / nx, Hn * cy1_0 / ny
+    cx2, cy2 = Wn * cx2_0 / nx, Hn * cy2_0 / ny
+
+    def ratios(rect, cx, cy, cx0, cy0):
+        x, y, w, h = rect
+        return jnp.stack([cx / (cx0 - x), cy / (cy0 - y), (Wn - cx) / (x + w - cx0),
+                          (Hn - cy) / (y + h - cy0)])
+
+    s0 = jnp.maximum(jnp.max(ratios(inner1, cx1, cy1, cx1_0, cy1_0)),
+                     jnp.max(ratios(inner2, cx2, cy2, cx2_0, cy2_0)))
+    s1 = jnp.minimum(jnp.min(ratios(outer1, cx1, cy1, cx1_0, cy1_0)),
+                     jnp.min(ratios(outer2, cx2, cy2, cx2_0, cy2_0)))
+    alpha = jnp.minimum(alpha, 1.0)
+    s = jnp.where(alpha >= 0, s0 * (1 - alpha) + s1 * alpha, 1.0)
+    f = fc * s
+    P1 = pmat(f, cx1, cy1, 0.0)
+    P2 = pmat(f, cx2, cy2, s * t[idx] * fc)
+    q_last = ((cx1 - cx2) if idx == 0 else (cy1 - cy2)) / t[idx]
+    Q = jnp.zeros((4, 4), dtype)
+    Q = Q.at[0, 0].set(1.0).at[1, 1].set(1.0).at[0, 3].set(-cx1).at[1, 3].set(-cy1)
+    Q = Q.at[2, 3].set(f).at[3, 2].set(-1.0 / t[idx]).at[3, 3].set(q_last)
+
+    def roi(inner, cx0, cy0, cx, cy):
+        # The integer pixels inside the scaled inner rectangle (what OpenCV 5.1 returns).
+        x, y, w, h = inner
+        x0, y0 = (x - cx0) * s + cx, (y - cy0) * s + cy
+        xa, ya = jnp.ceil(x0), jnp.ceil(y0)
+        return _rect_and(xa, ya, jnp.floor(x0 + w * s) - xa, jnp.floor(y0 + h * s) - ya, Wn, Hn)
+
+    rois = (roi(inner1, cx1_0, cy1_0, cx1, cy1), roi(inner2, cx2_0, cy2_0, cx2, cy2))
+    return R1, R2, P1, P2, Q, rois
+
+
+@functools.partial(jax.jit, static_argnames=("size", "new_size", "zero_disparity"))
+def _stereo_rectify(K1, D1, K2, D2, om, T, alpha, size, new_size, zero_disparity):
+    t = rodrigues(-0.5 * om) @ T
+    args = (K1, D1, K2, D2, om, T, alpha, size, new_size, zero_disparity)
+    # OpenCV picks the rectified axis (horizontal or vertical rig) from the larger component of the
+    # half-rotated baseline; both branches are traced so that the choice can follow the data.
+    return lax.cond(jnp.abs(t[0]) > jnp.abs(t[1]), lambda: _rectify(*args, idx=0),
+                    lambda: _rectify(*args, idx=1))
+
+
+def stereo_rectify(
+    K1,
+    d1,
+    K2,
+    d2,
+    image_size,
+    R,
+    T,
+    *,
+    alpha: float = -1.0,
+    zero_disparity: bool = True,
+    new_image_size=None,
+    return_roi: bool = False,
+):
+    """Rectifying rotations and projections of a calibrated rig, like `cv2.stereoRectify`.
+
+    **Arguments:**
+
+    - `K1`, `d1`, `K2`, `d2`: camera matrices and OpenCV distortion coefficients (0, 4, 5, 8, 12 or
+      None) of the left and right camera.
+    - `image_size`: `(width, height)` of the calibration images.
+    - `R`, `T`: the rig, `X_right = R @ X_left + T`; `R` is a 3x3 matrix or a rotation vector.
+    - `alpha`: free scaling, as in OpenCV: -1 keeps the focal length `(f1 + f2) / 2` (the default),
+      0 zooms so that only valid pixels are seen, 1 keeps every source pixel; in between interpolates.
+    - `zero_disparity`: `cv2.CALIB_ZERO_DISPARITY`: both principal points equal, so that points at
+      infinity have zero disparity.
+    - `new_image_size`: `(width, height)` of the rectified images (None: `image_size`).
+    - `return_roi`: also return the valid-pixel rectangles `(x, y, w, h)` of both rectified images.
+
+    **Returns:** `(R1, R2, P1, P2, Q)` (and `(roi1, roi2)` as integer arrays with `return_roi`):
+    rotations from each camera to its rectified frame, 3x4 rectified projections in the left rectified
+    frame, and the 4x4 disparity-to-depth matrix.
+
+    **References:** J.-Y. Bouguet, Camera Calibration Toolbox for Matlab (`rectify_stereo_pair.m`);
+    OpenCV `calib3d` `stereoRectify`.
+    """
+    K1 = _camera_matrix(K1, "K1")
+    K2 = _camera_matrix(K2, "K2")
+    D1, D2 = _dist12(d1, "d1"), _dist12(d2, "d2")
+    Rm = _checks.as_float_array(R, "R")
+    if Rm.shape == (3, 3):
+        om = rvec_from_matrix(_checks.check_finite(Rm, "R"))
+    elif Rm.size == 3:
+        om = _vec3(Rm, "R")
+    else:
+        raise ValueError(f"R must be a 3x3 rotation matrix or a rotation vector, got {Rm.shape}")
+    T = _vec3(T, "T")
+    if _checks.is_concrete(T) and not np.any(np.asarray(T) != 0):
+        raise ValueError("T must be a non-zero baseline")
+    size = tuple(int(s) for s in image_size)
+    new_size = size if new_image_size is None else tuple(int(s) for s in new_image_size)
+    if len(size) != 2 or min(size) <= 1 or len(new_size) != 2 or min(new_size) <= 0:
+        raise ValueError(f"image sizes must be (width, height) > 1, got {image_size}, "
+                         f"{new_image_size}")
+    dtype = jnp.result_type(K1.dtype, K2.dtype, D1.dtype, D2.dtype, om.dtype, T.dtype)
+    cast = lambda a: jnp.asarray(a, dtype)
+    R1, R2, P1, P2, Q, rois = _stereo_rectify(
+        cast(K1), cast(D1), cast(K2), cast(D2), cast(om), cast(T), cast(alpha), size, new_size,
+        bool(zero_disparity))
+    if return_roi:
+        return R1, R2, P1, P2, Q, (rois[0].astype(jnp.int32), rois[1].astype(jnp.int32))
+    return R1, R2, P1, P2, Q
+
+
+# --------------------------------------------------------------------------------------------------
+# triangulation
+
+
+def _proj_matrix(P, name) -> jax.Array:
+    P = _checks.as_float_array(P, name)
+    _checks.check_shape(P, (3, 4), name)
+    return _checks.check_finite(P, name)
+
+
+def _det3(a, b, c):
+    """Determinants of the 3x3 matrices with columns a, b, c (batched over leading axes)."""
+    return (a[..., 0] * (b[..., 1] * c[..., 2] - b[..., 2] * c[..., 1])
+            - b[..., 0] * (a[..., 1] * c[..., 2] - a[..., 2] * c[..., 1])
+            + c[..., 0] * (a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]))
+
+
+def _adj4(m):
+    """Adjugate of a 4x4 matrix given as nested lists of arrays (batched elementwise)."""
+
+    def minor(r, c):  # determinant of m without row r and column c
+        rows = [i for i in range(4) if i != r]
+        cols = [j for j in range(4) if j != c]
+        (a, b, e), (f, g, h), (p, q, s) = [[m[i][j] for j in cols] for i in rows]
+        return a * (g * s - h * q) - b * (f * s - h * p) + e * (f * q - g * p)
+
+    return [[(-1) ** (i + j) * minor(j, i) for j in range(4)] for i in range(4)]
+
+
+def _matvec(m, v):
+    return [sum(m[i][j] * v[j] for j in range(4)) for i in range(4)]
+
+
+def _dlt_fast(P1, P2, x1, x2):
+    # The rows of cv2.triangulatePoints, unscaled: its answer is the least right-singular vector of
+    # this A, which is what we must reproduce (any row or column scaling would change it with noise).
+    # Everything below works on lists of (N,) arrays (structure of arrays): XLA vectorises that far
+    # better than (N, 4, 4) tensors with tiny trailing axes.
+    rows = []
+    for P, x in ((P1, x1), (P2, x2)):
+        for c in range(2):
+            rows.append([x[..., c] * P[2, j] - P[c, j] for j in range(4)])
+    M = [[sum(r[i] * r[j] for r in rows) for j in range(4)] for i in range(4)]
+    # Least eigenvector of M = A^T A, by Rayleigh-quotient iteration with
+    # (M - sigma I)^{-1} = D (D M D - sigma D^2)^{-1} D ~ D adj(D M D - sigma D^2) D. D is the Jacobi
+    # equilibration (D M D has a unit diagonal) that keeps the cofactors accurate with pixel-sized
+    # entries. The start M^{-1} e_k, k the largest diagonal of the inverse, is already dominated by
+    # the least eigenvector (adj M = sum_i prod_{j != i} lambda_j u_i u_i^T); the iterations then
+    # converge cubically. All of it is elementwise over points: ~10x faster than a batched SVD.
+    tiny = jnp.finfo(x1.dtype).tiny
+    dsc = [1.0 / jnp.sqrt(jnp.maximum(M[i][i], tiny)) for i in range(4)]
+    Ms = [[M[i][j] * dsc[i] * dsc[j] for j in range(4)] for i in range(4)]
+    adj = _adj4(Ms)
+    diag = jnp.stack([jnp.abs(adj[i][i]) * dsc[i] * dsc[i] for i in range(4)], -1)
+    onehot = jax.nn.one_hot(jnp.argmax(diag, axis=-1), 4, dtype=x1.dtype)
+    v = [dsc[i] * sum(adj[i][j] * onehot[..., j] for j in range(4)) for i in range(4)]
+    for _ in range(3):
+        n = jnp.sqrt(sum(vi * vi for vi in v))
+        v = [vi / n for vi in v]
+        Mv = _matvec(M, v)
+        sigma = sum(v[i] * Mv[i] for i in range(4))
+        sh = [[Ms[i][j] - (sigma * dsc[i] * dsc[i] if i == j else 0.0) for j in range(4)]
+              for i in range(4)]
+        w = _matvec(_adj4(sh), [dsc[i] * v[i] for i in range(4)])
+        v = [dsc[i] * w[i] for i in range(4)]
+    return jnp.stack([v[0] / v[3], v[1] / v[3], v[2] / v[3]], axis=-1)
+
+
+def _dlt_eigh(P1, P2, x1, x2):
+    """The same solution through `eigh`: slower, but with a derivative JAX knows (used for it)."""
+    A = jnp.stack([
+        x1[..., :1] * P1[2] - P1[0], x1[..., 1:] * P1[2] - P1[1],
+        x2[..., :1] * P2[2] - P2[0], x2[..., 1:] * P2[2] - P2[1],
+    ], axis=-2)
+    _, V = jnp.linalg.eigh(jnp.einsum("...ki,...kj->...ij", A, A))
+    v = V[..., :, 0]
+    return v[..., :3] / v[..., 3:]
+
+
+@jax.custom_jvp
+def _dlt(P1, P2, x1, x2):
+    return _dlt_fast(P1, P2, x1, x2)
+
+
+@_dlt.defjvp
+def _dlt_jvp(primals, tangents):
+    # Differentiating the unrolled Rayleigh iterations would build a huge graph; the eigenvector's
+    # derivative (simple least eigenvalue) is the same and `eigh`'s JVP provides it.
+    _, dX = jax.jvp(_dlt_eigh, primals, tangents)
+    return _dlt_fast(*primals), dX
+
+
+def _centre_and_rays(P, x):
+    M, p4 = P[:, :3], P[:, 3]
+    Minv = jnp.linalg.inv(M)
+    C = -Minv @ p4
+    h = jnp.concatenate([x, jnp.ones_like(x[..., :1])], axis=-1)
+    return C, jnp.einsum("ij,...j->...i", Minv, h)
+
+
+def _midpoint(P1, P2, x1, x2):
+    C1, r1 = _centre_and_rays(P1, x1)
+    C2, r2 = _centre_and_rays(P2, x2)
+    w = C1 - C2
+    a = jnp.sum(r1 * r1, -1)
+    b = jnp.sum(r1 * r2, -1)
+    c = jnp.sum(r2 * r2, -1)
+    d = jnp.sum(r1 * w, -1)
+    e = jnp.sum(r2 * w, -1)
+    den = a * c - b * b
+    den = jnp.where(den == 0, 1.0, den)  # parallel rays: no finite answer; caught by the caller
+    s = (b * e - c * d) / den
+    u = (a * e - b * d) / den
+    return 0.5 * ((C1 + s[..., None] * r1) + (C2 + u[..., None] * r2))
+
+
+def _reproj_residual(P, X, x):
+    h = jnp.einsum("ij,...j->...i", P[:, :3], X) + P[:, 3]
+    return h[..., :2] / h[..., 2:] - x
+
+
+def _optimal(P1, P2, x1, x2, iters: int = 8):
+    """Two-view Gauss-Newton on the reprojection error from the DLT point (the 'gold standard')."""
+    X = _dlt(P1, P2, x1, x2)
+
+    def normal_eqs(P, X, x):
+        h = jnp.einsum("ij,...j->...i", P[:, :3], X) + P[:, 3]
+        uv = h[..., :2] / h[..., 2:]
+        r = uv - x
+        # d(u, v)/dX = (M_row - (u, v) M_2) / h_2
+        J = (P[None, :2, :3] - uv[..., :, None] * P[2, :3]) / h[..., 2, None, None]
+        return jnp.einsum("...ki,...kj->...ij", J, J), jnp.einsum("...ki,...k->...i", J, r)
+
+    def step(X, _):
+        A1, b1 = normal_eqs(P1, X, x1)
+        A2, b2 = normal_eqs(P2, X, x2)
+        A, b = A1 + A2, b1 + b2
+        c0, c1, c2 = A[..., :, 0], A[..., :, 1], A[..., :, 2]
+        det = _det3(c0, c1, c2)
+        det = jnp.where(det == 0, 1.0, det)
+        # Cramer's rule on the 3x3 normal equations: elementwise, so it vectorises over points.
+        dx = jnp.stack([_det3(b, c1, c2), _det3(c0, b, c2), _det3(c0, c1, b)], -1) / det[..., None]
+        return X - dx, None
+
+    X, _ = lax.scan(step, X, None, length=iters)
+    return X
+
+
+_TRIANGULATORS = {"dlt": _dlt, "midpoint": _midpoint, "optimal": _optimal}
+
+
+@functools.partial(jax.jit, static_argnames=("method",))
+def _triangulate(P1, P2, x1, x2, method):
+    return _TRIANGULATORS[method](P1, P2, x1, x2)
+
+
+def triangulate_points(
+    P1, P2, points1, points2, *, method: str = "dlt"
+) -> Float[Array, "*batch 3"]:
+    """Triangulate matched points of two views, like `cv2.triangulatePoints` but Euclidean.
+
+    **Arguments:**
+
+    - `P1`, `P2`: 3x4 projection matrices (e.g. `stereo_rectify`'s, or `K [R | t]`).
+    - `points1`, `points2`: `(..., 2)` matched pixels (OpenCV's `(2, N)` is not accepted: transpose
+      it).
+    - `method`: `"dlt"` (the homogeneous linear solution of `cv2.triangulatePoints`), `"midpoint"`
+      (the midpoint of the common perpendicular of the two rays) or `"optimal"` (minimises the
+      reprojection error in both images by Gauss-Newton from the DLT point; the maximum-likelihood
+      point for Gaussian pixel noise).
+
+    **Returns:** `(..., 3)` points in the frame of the projections. Batched over points, jittable and
+    differentiable in the matrices and the pixels.
+    """
+    if method not in _TRIANGULATORS:
+        raise ValueError(f"method must be one of {tuple(_TRIANGULATORS)}, got {method!r}")
+    P1 = _proj_matrix(P1, "P1")
+    P2 = _proj_matrix(P2, "P2")
+    x1 = _checks.as_float_array(points1, "points1")
+    x2 = _checks.as_float_array(points2, "points2")
+    if x1.shape != x2.shape or x1.ndim == 0 or x1.shape[-1] != 2:
+        raise ValueError(f"points1 and points2 must have the same shape (..., 2), got "
+                         f"{tuple(x1.shape)} and {tuple(x2.shape)}")
+    x1 = _checks.check_finite(x1, "points1")
+    x2 = _checks.check_finite(x2, "points2")
+    dtype = jnp.result_type(P1.dtype, P2.dtype, x1.dtype, x2.dtype)
+    return _triangulate(P1.astype(dtype), P2.astype(dtype), x1.astype(dtype), x2.astype(dtype),
+                        method)
+
+
+# --------------------------------------------------------------------------------------------------
+# disparity and depth
+
+
+def depth_from_disparity(disparity, focal, baseline) -> Float[Array, "*batch"]:
+    """`z = f * B / d` (rectified pinhole rig); NaN where `d <= 0` or `d` is NaN.
+
+    `focal` in pixels (`P1[0, 0]`), `baseline` in the unit of the result (`-P2[0, 3] / P2[0, 0]`).
+    The gradient is finite everywhere (zero where the depth is undefined).
+    """
+    d = jnp.asarray(disparity)
+    ok = d > 0
+    d_safe = jnp.where(ok, d, 1.0)
+    return jnp.where(ok, focal * baseline / d_safe, jnp.nan)
+
+
+def disparity_from_depth(depth, focal, baseline) -> Float[Array, "*batch"]:
+    """`d = f * B / z`, the inverse of `depth_from_disparity`; NaN where `z <= 0`."""
+    return depth_from_disparity(depth, focal, baseline)
+
+
+def depth_sigma(disparity, focal, baseline, disparity_sigma, *, cov_focal_baseline=None):
+    """Standard deviation of `z = f B / d` by first-order propagation.
+
+    `sigma_z^2 = (z / d)^2 sigma_d^2 + J C J^T` with `J = (B / d, f / d)` and `C` the 2x2 covariance of
+    `(focal, baseline)` (`cov_focal_baseline`, e.g. from a calibration; None: exact calibration).
+    The disparity term grows as `z^2 sigma_d / (f B)`: the reason stereo ranging degrades with distance.
+    """
+    d = jnp.asarray(disparity)
+    ok = d > 0
+    d_safe = jnp.where(ok, d, 1.0)
+    z = focal * baseline / d_safe
+    var = (z / d_safe) ** 2 * jnp.asarray(disparity_sigma) ** 2
+    if cov_focal_baseline is not None:
+        C = jnp.asarray(cov_focal_baseline)
+        if C.shape != (2, 2):
+            raise ValueError(f"cov_focal_baseline must be 2x2 (focal, baseline), got {C.shape}")
+        j0, j1 = baseline / d_safe, focal / d_safe
+        var = var + j0 * j0 * C[0, 0] + 2 * j0 * j1 * C[0, 1] + j1 * j1 * C[1, 1]
+    return jnp.where(ok, jnp.sqrt(var), jnp.nan)
+
+
+def reproject_image_to_3d(disparity, Q, *, handle_missing_values: bool = False):
+    """3-D points of a disparity map through `Q`, like `cv2.reprojectImageTo3D`.
+
+    `[X, Y, Z, W] = Q @ [x, y, d, 1]`, the point is `(X, Y, Z) / W`. Pixels whose disparity is NaN or
+    makes `W = 0` come back NaN; with `handle_missing_values=True` OpenCV's convention is used for
+    pixels at the minimum disparity or NaN (the "missing" ones): their Z is 10000.
+
+    **Returns:** `(H, W, 3)` points in the rectified left frame.
+    """
+    d = _checks.as_float_array(disparity, "disparity")
+    if d.ndim != 2:
+        raise ValueError(f"disparity must be a 2-D (H, W) map, got shape {tuple(d.shape)}")
+    Q = _checks.as_float_array(Q, "Q")
+    _checks.check_shape(Q, (4, 4), "Q")
+    Q = _checks.check_finite(Q, "Q")
+    dtype = jnp.result_type(d.dtype, Q.dtype)
+    return _reproject(d.astype(dtype), Q.astype(dtype), handle_missing_values)
+
+
+@functools.partial(jax.jit, static_argnames=("handle_missing_values",))
+def _reproject(d, Q, handle_missing_values):
+    H, W = d.shape
+    y, x = jnp.meshgrid(jnp.arange(H, dtype=d.dtype), jnp.arange(W, dtype=d.dtype), indexing="ij")
+    missing = jnp.isnan(d)
+    if handle_missing_values:
+        missing = missing | (d == jnp.nanmin(d))
+    dd = jnp.where(jnp.isnan(d), 0.0, d)
+    h = jnp.einsum("ij,hwj->hwi", Q, jnp.stack([x, y, dd, jnp.ones_like(x)], axis=-1))
+    ok = h[..., 3] != 0
+    Xs = h[..., :3] / jnp.where(ok, h[..., 3], 1.0)[..., None]
+    Xs = jnp.where(ok[..., None], Xs, jnp.nan)
+    if handle_missing_values:
+        return jnp.where(missing[..., None], Xs.at[..., 2].set(10000.0), Xs)
+    return jnp.where(missing[..., None], jnp.nan, Xs)

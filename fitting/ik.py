@@ -1,0 +1,367 @@
+"""Batched inverse kinematics by damped least squares (Levenberg-Marquardt) for small problems.
+
+`solve_ik` finds, for each of B targets, joint values `q` (n <= ~12 unknowns) with
+`forward_fn(q) = target` (m <= ~12 residuals) for any differentiable `forward_fn`: a CC chain
+(`cc_chain_position`), a DH chain (`DHChain.position`), a pose flattened to a vector, ...
+
+Why not a generic solver vmapped: `optimistix.LevenbergMarquardt` under `vmap` pays for its generality
+(lineax operators, a trust-region search, per-target control flow turned into selects) and runs at
+~16k solves/s on one CC segment on a 2-core CPU. This solver is specialised to tiny dense problems:
+
+- the Jacobian is `jax.jacfwd` (n forward tangents, cheap for n <= 12), evaluated at each trial point
+  together with the residual, so an accepted step reuses it;
+- the step solves the smaller of the two normal equations: `(J J^T + lam I) y = r, dq = -J^T y` when
+  m <= n (underdetermined, e.g. 3 position residuals and 6 CC unknowns; the minimum-norm LM step) or
+  `(J^T J + lam diag(J^T J)) dq = -J^T r` when m > n, with an unrolled Cholesky on (B,)-vectors
+  (LAPACK calls per 3x3 matrix cost more than the arithmetic);
+- one `lax.while_loop` runs the whole batch until every target has converged or stalled, each with its
+  own damping; bounds are kept by projecting (clipping) each trial point onto the box;
+- several starts per target are an extra batch axis; the start with the smallest residual is returned.
+
+Success is `|forward_fn(q) - target| <= atol`, not the solver's stopping reason: a stalled target
+(local minimum, unreachable target at the nearest reachable q, or step collapsed on a bound) is
+returned with `success = False` and its best q.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+# Status codes of IKSolution.status.
+SUCCESS, STALLED, MAX_STEPS = 0, 1, 2
+
+
+class IKSolution(eqx.Module):
+    """Result of `solve_ik`, one row per target.
+
+    **Fields:**
+
+    - `q`: `(B, n)` joint values (the best start for each target).
+    - `success`: `(B,)` `residual <= atol`.
+    - `residual`: `(B,)` Euclidean norm of `forward_fn(q) - target`.
+    - `iterations`: `(B,)` LM iterations used by the returned start.
+    - `status`: `(B,)` 0 = converged to the tolerance, 1 = stalled (step or decrease below the
+      tolerances, or damping at its ceiling: a local minimum or an unreachable target), 2 = ran out of
+      `max_steps`.
+    """
+
+    q: Float[Array, "B n"]
+    success: Bool[Array, " B"]
+    residual: Float[Array, " B"]
+    iterations: Int[Array, " B"]
+    status: Int[Array, " B"]
+
+
+def _chol_solve(A, b):
+    """Solve `A x = b` for one small SPD `A` (k x k) with an unrolled Cholesky factorisation."""
+    k = A.shape[-1]
+    tiny = jnp.finfo(A.dtype).tiny
+    L = [[None] * k for _ in range(k)]
+    inv = [None] * k
+    for j in range(k):
+        s = A[j, j] - sum((L[j][p] ** 2 for p in range(j)), start=jnp.zeros((), A.dtype))
+        inv[j] = jax.lax.rsqrt(jnp.maximum(s, tiny))
+        L[j][j] = 1.0 / inv[j]
+        for i in range(j + 1, k):
+            acc = A[i, j] - sum((L[i][p] * L[j][p] for p in range(j)), start=jnp.zeros((), A.dtype))
+            L[i][j] = acc * inv[j]
+    z = []
+    for i in range(k):
+        z.append((b[i] - sum((L[i][p] * z[p] for p in range(i)), start=jnp.zeros((), A.dtype)))
+                 * inv[i])
+    x = [None] * k
+    for i in reversed(range(k)):
+        acc = z[i] - sum((L[p][i] * x[p] for p in range(i + 1, k)), start=jnp.zeros((), A.dtype))
+        x[i] = acc * inv[i]
+    return jnp.stack(x)
+
+
+def _spd_solve(A, b):
+    if A.shape[-1] <= 12:
+        return _chol_solve(A, b)
+    return jnp.linalg.solve(A, b)
+
+
+def _lm_direction(J, r, mu):
+    m, n = J.shape
+    if m <= n:
+        A = J @ J.T
+        lam = mu * (jnp.trace(A) / m + jnp.finfo(J.dtype).eps)
+        y = _spd_solve(A + lam * jnp.eye(m, dtype=J.dtype), r)
+        return -(J.T @ y)
+    A = J.T @ J
+    d = jnp.diagonal(A)
+    lam = mu * (d + jnp.finfo(J.dtype).eps * (jnp.max(d) + 1.0))
+    return -_spd_solve(A + jnp.diag(lam), J.T @ r)
+
+
+def _lm_step(J, r, mu, q, lo, hi):
+    """LM step for one target: the minimum-norm form when m <= n, Marquardt-scaled otherwise.
+
+    Coordinates that sit on a bound and whose gradient points out of the box are frozen (their
+    Jacobian columns zeroed) before the step is solved for the others: clipping alone would cut the
+    step to a non-descent direction and stall LM on the bound (a length at its minimum, say).
+    """
+    g = J.T @ r
+    out = ((q <= lo) & (g > 0)) | ((q >= hi) & (g < 0))
+    return jnp.where(out, 0.0, _lm_direction(jnp.where(out[None, :], 0.0, J), r, mu))
+
+
+class _State(eqx.Module):
+    q: Array
+    r: Array
+    J: Array
+    cost: Array
+    mu: Array
+    done: Array
+    status: Array
+    it: Array
+    nu: Array
+
+
+def _residual_and_jacobian(forward_fn, q, target):
+    def f(q):
+        r = jnp.ravel(forward_fn(q)) - target
+        return r, r
+
+    J, r = jax.jacfwd(f, has_aux=True)(q)
+    return r, J
+
+
+@eqx.filter_jit
+def _init(forward_fn, targets, q0, lo, hi, atol, mu0):
+    q = jnp.clip(q0, lo, hi)
+    r, J = jax.vmap(lambda q, t: _residual_and_jacobian(forward_fn, q, t))(q, targets)
+    cost = jnp.sum(r * r, axis=-1)
+    ok = cost <= atol**2
+    N = q.shape[0]
+    return _State(q=q, r=r, J=J, cost=cost, mu=jnp.full((N,), mu0, q.dtype), done=ok,
+                  status=jnp.where(ok, SUCCESS, MAX_STEPS).astype(jnp.int32),
+                  it=jnp.zeros((N,), jnp.int32), nu=jnp.full((N,), 2.0, q.dtype))
+
+
+@eqx.filter_jit
+def _iterate(forward_fn, targets, state, lo, hi, atol, n_steps, xtol, ftol):
+    """Up to `n_steps` LM iterations of the whole batch, stopping early once all are done."""
+    rj = jax.vmap(lambda q, t: _residual_and_jacobian(forward_fn, q, t))
+    step = jax.vmap(_lm_step, in_axes=(0, 0, 0, 0, None, None))
+    mu_max = 1e12
+
+    def cond(c):
+        k, s = c
+        return (k < n_steps) & ~jnp.all(s.done)
+
+    def body(c):
+        k, s = c
+        dq = step(s.J, s.r, s.mu, s.q, lo, hi)
+        q_new = jnp.clip(s.q + dq, lo, hi)
+        r_new, J_new = rj(q_new, targets)
+        cost_new = jnp.sum(r_new * r_new, axis=-1)
+        # A NaN cost (the model outside its domain) compares False: a rejected step.
+        accept = (cost_new < s.cost) & ~s.done
+        sel = lambda a, b: jnp.where(accept.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+        moved = q_new - s.q
+        small_step = jnp.sum(moved * moved, axis=-1) <= xtol**2 * (jnp.sum(s.q * s.q, axis=-1) + xtol)
+        small_decrease = accept & (s.cost - cost_new <= ftol * s.cost)
+        cost = jnp.where(accept, cost_new, s.cost)
+        # Nielsen's damping update from the gain ratio rho = actual / predicted (Gauss-Newton model)
+        # decrease: a poor model (large residual, curved problem) keeps the damping up, where a plain
+        # "divide on success" rule falls back to Gauss-Newton steps that overshoot and converge only
+        # linearly.
+        model = s.r + jnp.einsum("nij,nj->ni", s.J, q_new - s.q)
+        predicted = s.cost - jnp.sum(model * model, axis=-1)
+        rho = (s.cost - cost_new) / jnp.where(predicted > 0, predicted, jnp.inf)
+        shrink = jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+        mu = jnp.where(accept, jnp.maximum(s.mu * shrink, 1e-15), s.mu * s.nu)
+        nu = jnp.where(accept, 2.0, 2.0 * s.nu)
+        mu = jnp.where(s.done, s.mu, mu)
+        nu = jnp.where(s.done, s.nu, nu)
+        success = cost <= atol**2
+        stalled = ~success & (small_step | small_decrease | (mu >= mu_max))
+        newly = ~s.done & (success | stalled)
+        status = jnp.where(newly, jnp.where(success, SUCCESS, STALLED), s.status)
+        return k + 1, _State(q=sel(q_new, s.q), r=sel(r_new, s.r), J=sel(J_new, s.J), cost=cost,
+                             mu=mu, done=s.done | success | stalled,
+                             status=status.astype(jnp.int32), it=s.it + (~s.done).astype(jnp.int32),
+                             nu=nu)
+
+    _, s = jax.lax.while_loop(cond, body, (jnp.asarray(0, jnp.int32), state))
+    return s
+
+
+@jax.jit
+def _gather(state, targets, idx):
+    return jax.tree.map(lambda a: a[idx], state), targets[idx]
+
+
+@jax.jit
+def _scatter(state, part, idx):
+    return jax.tree.map(lambda a, b: a.at[idx].set(b), state, part)
+
+
+def _run(forward_fn, targets, q0, lo, hi, atol, max_steps, mu0, xtol, ftol, phase_steps):
+    """LM over the batch in phases; after each phase the unfinished targets are compacted into a
+    smaller batch (padded to a power of two to bound recompilation), so that a few slow targets do not
+    keep every finished one iterating."""
+    state = _init(forward_fn, targets, q0, lo, hi, atol, mu0)
+    N = q0.shape[0]
+    idx_all = None
+    steps_done = 0
+    while steps_done < max_steps:
+        k = min(phase_steps, max_steps - steps_done)
+        if idx_all is None:
+            state = _iterate(forward_fn, targets, state, lo, hi, atol, k, xtol, ftol)
+        else:
+            part, tgt = _gather(state, targets, idx_all)
+            part = _iterate(forward_fn, tgt, part, lo, hi, atol, k, xtol, ftol)
+            state = _scatter(state, part, idx_all)
+        steps_done += k
+        remaining = np.nonzero(~np.asarray(state.done))[0]
+        if remaining.size == 0:
+            break
+        size = min(N, max(16, 1 << int(np.ceil(np.log2(remaining.size)))))
+        # Padding repeats a remaining index: its duplicates compute the same values.
+        idx_all = jnp.asarray(np.concatenate([remaining, np.full(size - remaining.size, remaining[0])]))
+    return state
+
+
+def _as_array(x, name, dtype=None):
+    try:
+        a = jnp.asarray(x, dtype=dtype)
+    except TypeError as e:
+        raise TypeError(f"{name} must be an array of numbers, got {type(x).__name__}") from e
+    return a
+
+
+def _concrete_finite(x, name):
+    if not isinstance(x, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(x))):
+        raise ValueError(f"{name} contains NaN or infinite values")
+
+
+def solve_ik(
+    forward_fn,
+    targets: Float[Array, "B ..."],
+    q0: Float[Array, " n"] | Float[Array, "B n"] | Float[Array, "B S n"],
+    *,
+    bounds: tuple | None = None,
+    restarts: int = 0,
+    key: jax.Array | None = None,
+    atol: float | None = None,
+    max_steps: int = 64,
+    damping: float = 1e-3,
+    xtol: float | None = None,
+    ftol: float | None = None,
+    phase_steps: int = 4,
+) -> IKSolution:
+    """Batched inverse kinematics: `q` with `forward_fn(q) = target` for every target, by LM.
+
+    **Arguments:**
+
+    - `forward_fn`: `q (n,) -> (...)` differentiable, jit-able forward kinematics for ONE
+      configuration (it is vmapped), returning an array shaped like one target. It is a static
+      argument of the compiled solver: pass a module-level function or an `eqx.Module` method, not a
+      new lambda per call, to avoid recompiling.
+    - `targets`: `(B, ...)` targets.
+    - `q0`: initial guess, `(n,)` shared, `(B, n)` per target or `(B, S, n)` with S starts each.
+    - `bounds`: `(lo, hi)` each broadcastable to `(n,)` (use +-inf for an unbounded coordinate), or
+      None. Every iterate is projected onto the box.
+    - `restarts`: number of extra random starts per target, uniform in the box on coordinates with
+      finite bounds and `q0 + U(-pi, pi)` on unbounded ones (angles); the best start is returned.
+    - `key`: PRNG key for the restarts (default `jax.random.key(0)`).
+    - `atol`: success tolerance on the residual norm, in the units of the targets (default 1e-9 in
+      float64, 1e-4 in float32).
+    - `max_steps`: LM iterations at most (the batch runs until all targets are done or this).
+    - `damping`: initial relative damping `mu` (`lam = mu * trace(J J^T) / m`, or Marquardt's
+      `mu * diag(J^T J)`); adapted per target (x1/3 on success, x4 on failure).
+    - `xtol`, `ftol`: stall tolerances on the relative step and the relative cost decrease (defaults
+      `sqrt(eps) * 1e-2` and `eps * 1e4`).
+    - `phase_steps`: iterations between compactions of the unfinished targets into a smaller batch.
+
+    **Returns:** an `IKSolution` (q, success, residual, iterations, status).
+
+    Raises `ValueError` for NaN/inf targets or start, bounds with `lo > hi`, a start or forward
+    function of the wrong shape, and `TypeError` for non-numeric input.
+    """
+    targets = _as_array(targets, "targets")
+    q0 = _as_array(q0, "q0")
+    if not jnp.issubdtype(targets.dtype, jnp.floating):
+        targets = targets.astype(jnp.result_type(float))
+    dtype = jnp.result_type(targets.dtype, q0.dtype if jnp.issubdtype(q0.dtype, jnp.floating)
+                            else targets.dtype)
+    targets, q0 = targets.astype(dtype), q0.astype(dtype)
+    if targets.ndim < 1:
+        raise ValueError("targets must have a leading batch axis, shape (B, ...)")
+    _concrete_finite(targets, "targets")
+    _concrete_finite(q0, "q0")
+    B = targets.shape[0]
+    if q0.ndim == 1:
+        q0 = jnp.broadcast_to(q0, (B, 1) + q0.shape)
+    elif q0.ndim == 2:
+        if q0.shape[0] != B:
+            raise ValueError(f"q0 of shape (B, n) must have B = {B} rows, got {q0.shape}")
+        q0 = q0[:, None, :]
+    elif q0.ndim != 3 or q0.shape[0] != B:
+        raise ValueError(f"q0 must have shape (n,), (B, n) or (B, S, n) with B = {B}, got {q0.shape}")
+    n = q0.shape[-1]
+
+    if bounds is None:
+        lo = jnp.full((n,), -jnp.inf, dtype)
+        hi = jnp.full((n,), jnp.inf, dtype)
+    else:
+        try:
+            lo, hi = bounds
+        except (TypeError, ValueError) as e:
+            raise TypeError("bounds must be a pair (lo, hi)") from e
+        lo = jnp.broadcast_to(_as_array(lo, "bounds[0]", dtype), (n,))
+        hi = jnp.broadcast_to(_as_array(hi, "bounds[1]", dtype), (n,))
+        if np.any(np.isnan(np.asarray(lo))) or np.any(np.isnan(np.asarray(hi))):
+            raise ValueError("bounds contain NaN")
+        if np.any(np.asarray(lo) > np.asarray(hi)):
+            bad = np.nonzero(np.asarray(lo) > np.asarray(hi))[0].tolist()
+            raise ValueError(f"bounds have lo > hi at coordinates {bad}: lo={np.asarray(lo)}, "
+                             f"hi={np.asarray(hi)}")
+
+    out = jax.eval_shape(forward_fn, jax.ShapeDtypeStruct((n,), dtype))
+    if not hasattr(out, "shape") or tuple(out.shape) != tuple(targets.shape[1:]):
+        got = getattr(out, "shape", type(out).__name__)
+        raise ValueError(f"forward_fn(q) must return an array shaped like one target "
+                         f"{tuple(targets.shape[1:])}, got {got}")
+    m = int(np.prod(targets.shape[1:], dtype=int))
+
+    if not isinstance(restarts, (int, np.integer)) or restarts < 0:
+        raise ValueError(f"restarts must be a non-negative integer, got {restarts}")
+    if restarts:
+        key = jax.random.key(0) if key is None else key
+        u = jax.random.uniform(key, (B, restarts, n), dtype)
+        finite = jnp.isfinite(lo) & jnp.isfinite(hi)
+        box = jnp.where(finite, lo, 0.0) + u * jnp.where(finite, hi - lo, 0.0)
+        around = q0[:, :1, :] + (2.0 * u - 1.0) * jnp.pi
+        q0 = jnp.concatenate([q0, jnp.where(finite, box, around)], axis=1)
+    S = q0.shape[1]
+
+    eps = float(jnp.finfo(dtype).eps)
+    if atol is None:
+        atol = 1e-9 if dtype == jnp.float64 else 1e-4
+    if not atol > 0:
+        raise ValueError(f"atol must be > 0, got {atol}")
+    xtol = float(np.sqrt(eps) * 1e-2) if xtol is None else xtol
+    ftol = eps * 1e4 if ftol is None else ftol
+
+    flat_t = jnp.repeat(targets.reshape(B, m), S, axis=0)
+    st = _run(forward_fn, flat_t, q0.reshape(B * S, n), lo, hi, jnp.asarray(atol, dtype),
+              int(max_steps), jnp.asarray(damping, dtype), jnp.asarray(xtol, dtype),
+              jnp.asarray(ftol, dtype), int(phase_steps))
+    q, res = st.q.reshape(B, S, n), jnp.sqrt(st.cost).reshape(B, S)
+    it, status = st.it.reshape(B, S), st.status.reshape(B, S)
+    best = jnp.argmin(jnp.where(jnp.isnan(res), jnp.inf, res), axis=1)
+    take = lambda a: jnp.take_along_axis(a, best.reshape((B, 1) + (1,) * (a.ndim - 2)), axis=1)[:, 0]
+    res_b = take(res)
+    return IKSolution(q=take(q), success=res_b <= atol, residual=res_b, iterations=take(it),
+                      status=take(status))
+
+
+__all__ = ["IKSolution", "solve_ik"]

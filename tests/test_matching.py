@@ -1,0 +1,71 @@
+"""Dense matching on synthetic rectified pairs with known disparity; ROI mode; bad input."""
+
+import numpy as np
+import pytest
+
+from diffcam.matching import disparity
+
+H, W, D, TRUE_D = 40, 64, 12, 5
+
+
+def pair(seed=0):
+    rng = np.random.default_rng(seed)
+    base = rng.uniform(0, 255, (H, W + TRUE_D))
+    # smooth a little so that sub-pixel structure exists, keep strong texture
+    base = (base + np.roll(base, 1, 1) + np.roll(base, 1, 0)) / 3
+    left = base[:, :W].astype(np.uint8)
+    right = base[:, TRUE_D:].astype(np.uint8)  # right[:, x - d] = left[:, x]: disparity d everywhere
+    return left, right
+
+
+INTERIOR = (slice(6, H - 6), slice(TRUE_D + 6, W - 6))
+
+
+@pytest.mark.parametrize("method", ["sad", "census", "census-mean", "sad-census", "census-sgm"])
+def test_constant_disparity_recovered(method):
+    left, right = pair()
+    d = np.asarray(disparity(left, right, max_disparity=D, method=method))
+    assert d.dtype == np.float32 and d.shape == (H, W)
+    inner = d[INTERIOR]
+    assert np.mean(np.abs(inner - TRUE_D) <= 0.5) > 0.97
+
+
+def test_left_right_check_invalidates_occlusions():
+    left, right = pair(1)
+    # paint an object into the left view only: it has no match in the right view
+    left = left.copy()
+    left[15:25, 30:40] = np.random.default_rng(5).uniform(0, 255, (10, 10)).astype(np.uint8)
+    d = np.asarray(disparity(left, right, max_disparity=D, method="census", lr_check=1.0))
+    assert np.isnan(d[15:25, 30:40]).mean() > 0.3
+    assert np.isfinite(d[INTERIOR][:5]).mean() > 0.9
+
+
+def test_roi_matches_full_computation():
+    left, right = pair(2)
+    full = np.asarray(disparity(left, right, max_disparity=D, method="census"))
+    roi = np.asarray(disparity(left, right, max_disparity=D, method="census", roi=(44, 20, 12)))
+    inside = np.zeros((H, W), bool)
+    inside[14:26, 38:50] = True
+    np.testing.assert_array_equal(roi[inside], full[inside])
+    assert np.all(np.isnan(roi[~inside]))
+
+
+def test_bad_input():
+    left, right = pair()
+    with pytest.raises(ValueError, match="same shape"):
+        disparity(left, right[:, :-1], max_disparity=D)
+    with pytest.raises(TypeError, match="same dtype"):
+        disparity(left, right.astype(np.float32), max_disparity=D)
+    for bad in (0, -3, W, W + 5):
+        with pytest.raises(ValueError, match="max_disparity"):
+            disparity(left, right, max_disparity=bad)
+    with pytest.raises(ValueError, match="method"):
+        disparity(left, right, max_disparity=D, method="bm")
+    with pytest.raises(ValueError, match="roi"):
+        disparity(left, right, max_disparity=D, roi=(W + 3, 5, 10))
+    with pytest.raises(ValueError, match="NaN"):
+        f = left.astype(np.float32)
+        f[0, 0] = np.nan
+        disparity(f, right.astype(np.float32), max_disparity=D)
+    with pytest.raises(ValueError, match="grey"):
+        disparity(left[None], right[None], max_disparity=D)
