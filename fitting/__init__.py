@@ -15,6 +15,9 @@ from .io import read_camera_yaml as read_camera_yaml
 from .io import read_stereo_yaml as read_stereo_yaml
 from .io import write_camera_yaml as write_camera_yaml
 from .io import write_stereo_yaml as write_stereo_yaml
+from .joint_calibration import JointCalibrationResult as JointCalibrationResult
+from .joint_calibration import joint_calibration as joint_calibration
+from .joint_calibration import sequential_calibration as sequential_calibration
 from .lm import structured_lm as structured_lm
 from .stereo_calibrate import StereoCalibrationResult as StereoCalibrationResult
 from .stereo_calibrate import stereo_calibrate as stereo_calibrate
