@@ -1,52 +1,96 @@
-"""calibrate_camera vs cv2.calibrateCamera on identical synthetic corners (9x6 board).
+"""calibrate_camera vs cv2.calibrateCamera on identical synthetic corners (9x6 board, opencv5 model).
 
-Prints, per view count, the median warm time of each over repeats, the ratio measured in the same run,
-and |rms - OpenCV's rms|; and, once, the first call in this process (compilation included). Both solvers
-get tight stopping criteria so that both converge (OpenCV: COUNT+EPS, 1000, 1e-15).
+Prints, per view count, the median warm time of each over repeats (wall clock and process CPU time,
+interleaved so that both see the same machine load), their ratios, |rms - OpenCV's rms| and the
+iteration counts; then the first call in a fresh Python process (a subprocess, compilation included,
+imports excluded, the persistent compilation cache off), also in wall and CPU time. Both solvers get
+tight stopping criteria so that both converge to the same minimum (OpenCV: COUNT+EPS, 1000, 1e-15).
 
-    python benchmarks/bench_calibrate.py [--views 15 50 200 1000] [--repeats 5]
+On a shared machine the wall-clock numbers depend on the load (printed); the CPU times much less.
+
+    python benchmarks/bench_calibrate.py [--views 15 50 200 1000] [--repeats 7] [--first-calls 3]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
 import sys
 import time
 
 import cv2
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, "..", "tests"))
 from calib_helpers import SIZE, TIGHT, f32, synthetic_views  # noqa: E402
+
+# Run in a fresh interpreter: everything is imported before the clock starts.
+FIRST_CALL = r"""
+import json, os, sys, time
+sys.path.insert(0, {tests!r})
+import jax
+jax.config.update("jax_enable_compilation_cache", False)
+from calib_helpers import SIZE, synthetic_views
+from fitting.calibrate import calibrate_camera
+obj, img = synthetic_views({views}, seed={views})
+t0, c0 = time.perf_counter(), time.process_time()
+res = calibrate_camera(obj, img, SIZE)
+print(json.dumps(dict(wall=time.perf_counter() - t0, cpu=time.process_time() - c0,
+                      converged=bool(res.converged))))
+"""
+
+
+def _timed(f):
+    t0, c0 = time.perf_counter(), time.process_time()
+    out = f()
+    return out, time.perf_counter() - t0, time.process_time() - c0
+
+
+def first_call(views: int) -> dict:
+    env = dict(os.environ, JAX_ENABLE_COMPILATION_CACHE="false")
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    code = FIRST_CALL.format(tests=os.path.join(HERE, "..", "tests"), views=views)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                         cwd=os.path.join(HERE, ".."), check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--views", type=int, nargs="+", default=[15, 50, 200, 1000])
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--first-calls", type=int, default=3, help="fresh processes for the first call")
     args = ap.parse_args(argv)
     from fitting.calibrate import calibrate_camera
 
-    print(f"{'views':>6} {'diffcam warm (s)':>17} {'cv2 (s)':>10} {'speed-up':>9} "
-          f"{'|drms| px':>10} {'first call (s)':>15}")
-    for i, v in enumerate(args.views):
+    print(f"load average at start: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
+    print(f"{'views':>6} {'cv2 wall':>9} {'ours wall':>9} {'ratio':>6} {'cv2 cpu':>8} "
+          f"{'ours cpu':>8} {'ratio':>6} {'|drms| px':>10} {'iters':>6}")
+    for v in args.views:
         obj, img = synthetic_views(v, seed=v)
-        t0 = time.perf_counter()
-        res = calibrate_camera(obj, img, SIZE)
-        first = time.perf_counter() - t0
+        o32, i32 = f32(obj), f32(img)
+        calibrate_camera(obj, img, SIZE)  # compile for this shape
         ours, ref = [], []
         for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            res = calibrate_camera(obj, img, SIZE)
-            ours.append(time.perf_counter() - t0)
-            t0 = time.perf_counter()
-            rms = cv2.calibrateCamera(f32(obj), f32(img), SIZE, None, None, criteria=TIGHT)[0]
-            ref.append(time.perf_counter() - t0)
-        mo, mr = float(np.median(ours)), float(np.median(ref))
-        note = f"{first:15.3f}" + ("" if i == 0 else " (new shape)")
-        print(f"{v:6d} {mo:17.4f} {mr:10.4f} {mr / mo:8.1f}x {abs(res.rms - rms):10.2e} {note}"
+            res, w, c = _timed(lambda: calibrate_camera(obj, img, SIZE))
+            ours.append((w, c))
+            out, w, c = _timed(lambda: cv2.calibrateCamera(o32, i32, SIZE, None, None,
+                                                          criteria=TIGHT))
+            ref.append((w, c))
+        mo, mr = np.median(ours, axis=0), np.median(ref, axis=0)
+        print(f"{v:6d} {mr[0]:9.4f} {mo[0]:9.4f} {mr[0] / mo[0]:5.1f}x {mr[1]:8.4f} {mo[1]:8.4f} "
+              f"{mr[1] / mo[1]:5.1f}x {abs(res.rms - out[0]):10.2e} {res.iterations:>6d}"
               + ("" if res.converged else f"  NOT CONVERGED: {res.reason}"), flush=True)
+    for v in sorted({args.views[0], 15}):
+        runs = [first_call(v) for _ in range(args.first_calls)]
+        wall = np.median([r["wall"] for r in runs])
+        cpu = np.median([r["cpu"] for r in runs])
+        print(f"first call in a fresh process, {v} views (median of {len(runs)}): wall "
+              f"{wall:.2f} s, CPU {cpu:.2f} s; converged: {all(r['converged'] for r in runs)}; "
+              f"load average now {os.getloadavg()[0]:.1f}", flush=True)
 
 
 if __name__ == "__main__":

@@ -99,3 +99,70 @@ def block_match_disparity(left, right, *, center, window=21, max_disp=64):
     den = c0 - 2 * c1 + c2
     sub = 0.5 * (c0 - c2) / den if den > 0 else 0.0
     return np.round((d + sub) * 16) / 16  # SGBM reports disparity in 1/16 px
+
+
+TOP_BGR = GREEN_BGR  # the green disc on top of each test object (what the HSV tracker segments)
+SIDE_BGR = np.array([120, 120, 120], np.float64)
+ARM_BGR = np.array([200, 200, 205], np.float64)
+
+
+def render_tabletop(*, K, R, center, size, cylinders=(), boxes=()):
+    """Ray-cast a table-top scene: BGR uint8 image and the z-depth map (along the optical axis).
+
+    World: the table is the plane Z = 0 (Z up), units cm. The camera has intrinsics `K`, rotation
+    `R` (world -> camera, OpenCV axes) and centre `center` (world), image `size = (h, w)`; one ray
+    per pixel centre (no anti-aliasing). `cylinders`: `(x, y, radius, height)` standing on the table,
+    grey sides with a green top; `boxes`: `(x0, x1, y0, y1, z0, z1)` axis-aligned (the robot arm).
+    """
+    h, w = size
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    # Ray directions with unit camera z, so that the ray parameter t of a hit is its z-depth.
+    rays_c = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T
+    d = rays_c @ R  # rows of R^T applied: camera -> world directions
+    C = np.asarray(center, np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_best = np.where(d[..., 2] < 0, -C[2] / d[..., 2], np.inf)  # the table, Z = 0
+        colour = np.broadcast_to(FLOOR_BGR, (h, w, 3)).copy()
+        for cx, cy, r, H in cylinders:
+            t_top = (H - C[2]) / d[..., 2]
+            px, py = C[0] + t_top * d[..., 0] - cx, C[1] + t_top * d[..., 1] - cy
+            hit_top = (t_top > 0) & (px * px + py * py <= r * r)
+            # Side wall: |C_xy + t d_xy - c|^2 = r^2, the nearer root, between the table and the top.
+            ox, oy = C[0] - cx, C[1] - cy
+            a = d[..., 0] ** 2 + d[..., 1] ** 2
+            b = 2 * (ox * d[..., 0] + oy * d[..., 1])
+            disc = b * b - 4 * a * (ox * ox + oy * oy - r * r)
+            t_side = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a)
+            z_side = C[2] + t_side * d[..., 2]
+            hit_side = (disc >= 0) & (t_side > 0) & (z_side >= 0) & (z_side <= H)
+            for hit, t, col in ((hit_top, t_top, TOP_BGR), (hit_side, t_side, SIDE_BGR)):
+                near = hit & (t < t_best)
+                t_best = np.where(near, t, t_best)
+                colour[near] = col
+        for x0, x1, y0, y1, z0, z1 in boxes:
+            lo, hi = np.array([x0, y0, z0]), np.array([x1, y1, z1])
+            ta, tb = (lo - C) / d, (hi - C) / d
+            t_in = np.max(np.minimum(ta, tb), axis=-1)
+            t_out = np.min(np.maximum(ta, tb), axis=-1)
+            near = (t_out >= t_in) & (t_in > 0) & (t_in < t_best)
+            t_best = np.where(near, t_in, t_best)
+            colour[near] = ARM_BGR
+    if not np.all(np.isfinite(t_best)):
+        raise ValueError("render_tabletop: some pixels see no surface (the view reaches the horizon)")
+    return np.clip(np.rint(colour), 0, 255).astype(np.uint8), t_best
+
+
+def smooth_field(shape, px_per_unit, rng, *, wavelengths=(3.0, 15.0), terms=8):
+    """A smooth random field of unit standard deviation (sum of random plane waves), `(h, w)`.
+
+    Wavelengths are in world units (`px_per_unit` pixels per unit); a stand-in for the spatially
+    correlated error of a monocular depth network.
+    """
+    h, w = shape
+    y, x = np.mgrid[0:h, 0:w] / px_per_unit
+    out = np.zeros(shape)
+    for _ in range(terms):
+        lam = np.exp(rng.uniform(np.log(wavelengths[0]), np.log(wavelengths[1])))
+        ang, ph = rng.uniform(0, 2 * np.pi, 2)
+        out += np.sin(2 * np.pi * (np.cos(ang) * x + np.sin(ang) * y) / lam + ph)
+    return out / np.sqrt(terms / 2)

@@ -61,7 +61,10 @@ def main(argv=None):
                 rep.append(k)
     dist, disp, rep = np.array(dist), np.array(disp), np.array(rep)
     train, test = rep % 2 == 0, rep % 2 == 1
-    curves = {n: fit_depth_curve(disp[train], dist[train], **kw) for n, kw in SPECS.items()}
+    # Test samples get zero weight rather than being cut out: the fits keep the full length, the
+    # one cross_validate uses below, so each model compiles once.
+    curves = {n: fit_depth_curve(disp, dist, weights=train.astype(np.float64), **kw)
+              for n, kw in SPECS.items()}
     rows = []
     for z in np.unique(dist[test]):
         sel = test & (dist == z)

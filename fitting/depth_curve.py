@@ -87,9 +87,7 @@ class DepthCurve(eqx.Module):
 
     def __call__(self, x: Float[Array, "*batch"]) -> Float[Array, "*batch"]:
         """Distances at measurements `x` (elementwise)."""
-        x = jnp.asarray(x)
-        g = jnp.vectorize(lambda xi: self._g(self.params, xi))(x)
-        return 1.0 / g if self.model == "scale-shift" else g
+        return _evaluate(self, jnp.asarray(x))
 
     def predict_sigma(self, x: Float[Array, "*batch"], *, kind: str = "prediction"):
         """Standard deviation of the predicted distance at `x` (delta method).
@@ -99,18 +97,7 @@ class DepthCurve(eqx.Module):
         """
         if kind not in ("mean", "prediction"):
             raise ValueError(f"kind must be 'mean' or 'prediction', got {kind!r}")
-
-        def one(xi):
-            j = jax.grad(self._g)(self.params, xi)
-            var = j @ self.covariance @ j
-            if kind == "prediction":
-                var = var + self.sigma**2
-            s = jnp.sqrt(var)
-            if self.model == "scale-shift":
-                s = s / self._g(self.params, xi) ** 2  # d(1/g) = -dg / g^2
-            return s
-
-        return jnp.vectorize(one)(jnp.asarray(x))
+        return _predict_sigma(self, jnp.asarray(x), kind)
 
     def coefficients(self) -> np.ndarray:
         """Parameters in the user's units, as float64 numpy.
@@ -127,6 +114,30 @@ class DepthCurve(eqx.Module):
         return cheb.convert(kind=np.polynomial.Polynomial, domain=[-1, 1], window=[-1, 1]).coef[::-1]
 
 
+# Evaluation is jitted at module level with the curve as an argument (a pytree: model, loss and
+# degree are static fields), so each (model, degree, shape of x) compiles once; calling the curve
+# eagerly would dispatch and compile every primitive of the vectorised model one by one.
+@eqx.filter_jit
+def _evaluate(curve: DepthCurve, x):
+    g = jnp.vectorize(lambda xi: curve._g(curve.params, xi))(x)
+    return 1.0 / g if curve.model == "scale-shift" else g
+
+
+@eqx.filter_jit
+def _predict_sigma(curve: DepthCurve, x, kind: str):
+    def one(xi):
+        j = jax.grad(curve._g)(curve.params, xi)
+        var = j @ curve.covariance @ j
+        if kind == "prediction":
+            var = var + curve.sigma**2
+        s = jnp.sqrt(var)
+        if curve.model == "scale-shift":
+            s = s / curve._g(curve.params, xi) ** 2  # d(1/g) = -dg / g^2
+        return s
+
+    return jnp.vectorize(one)(x)
+
+
 def _vec(x, name):
     a = _checks.check_finite(_checks.as_float_array(x, name), name)
     if a.ndim != 1:
@@ -139,16 +150,18 @@ def _validate(x, distance, weights=None):
     if x.shape != d.shape:
         raise ValueError(f"x and distance must have the same length, got {x.shape[0]} and "
                          f"{d.shape[0]}")
-    if not bool(jnp.all(d > 0)):
-        raise ValueError(f"distances must be positive, got min {float(jnp.min(d))}")
+    # The checks run in numpy: the inputs are concrete here, and eager jnp ops would compile one
+    # small program per primitive and array length.
+    if not np.all(np.asarray(d) > 0):
+        raise ValueError(f"distances must be positive, got min {float(np.min(np.asarray(d)))}")
     if weights is not None:
         w = _vec(weights, "weights")
         if w.shape != x.shape:
             raise ValueError(f"weights must have the length of x ({x.shape[0]}), got {w.shape[0]}")
-        if not bool(jnp.all(w >= 0)):
+        if not np.all(np.asarray(w) >= 0):
             raise ValueError("weights must be non-negative (zero excludes a point)")
     else:
-        w = jnp.ones_like(x)
+        w = jnp.asarray(np.ones(x.shape, x.dtype))
     return x, d, w
 
 
@@ -206,9 +219,11 @@ def fit_depth_curve(x, distance, *, model: str = "poly", degree: int | None = No
                          f"(one degree of freedom for the residual sigma), got {n}")
 
     dtype = x.dtype
-    lo, hi = jnp.min(x[used]), jnp.max(x[used])
-    center = (lo + hi) / 2 if model == "poly" else jnp.zeros((), dtype)
-    scale = jnp.where(hi > lo, (hi - lo) / 2, 1.0) if model == "poly" else jnp.ones((), dtype)
+    xu = np.asarray(x)[used]
+    lo, hi = xu.min(), xu.max()
+    center = (lo + hi) / 2 if model == "poly" else 0.0
+    scale = ((hi - lo) / 2 if hi > lo else 1.0) if model == "poly" else 1.0
+    center, scale = jnp.asarray(center, dtype), jnp.asarray(scale, dtype)
     h = jnp.asarray(1.0 if height is None else height, dtype)
     if model == "relative-quadratic" and not float(h) > 0:
         raise ValueError(f"height must be positive, got {height}")

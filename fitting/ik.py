@@ -34,6 +34,12 @@ from jaxtyping import Array, Bool, Float, Int
 # Status codes of IKSolution.status.
 SUCCESS, STALLED, MAX_STEPS = 0, 1, 2
 
+# Iterations of the whole batch before only the unfinished targets iterate on (most 2-segment CC
+# targets converge in 5-7), and the least size of the batches those are gathered into (N / 16 for
+# large N).
+_FAST_STEPS = 8
+_CHUNK = 256
+
 
 class IKSolution(eqx.Module):
     """Result of `solve_ik`, one row per target.
@@ -132,7 +138,6 @@ def _residual_and_jacobian(forward_fn, q, target):
     return r, J
 
 
-@eqx.filter_jit
 def _init(forward_fn, targets, q0, lo, hi, atol, mu0):
     q = jnp.clip(q0, lo, hi)
     r, J = jax.vmap(lambda q, t: _residual_and_jacobian(forward_fn, q, t))(q, targets)
@@ -144,9 +149,9 @@ def _init(forward_fn, targets, q0, lo, hi, atol, mu0):
                   it=jnp.zeros((N,), jnp.int32), nu=jnp.full((N,), 2.0, q.dtype))
 
 
-@eqx.filter_jit
-def _iterate(forward_fn, targets, state, lo, hi, atol, n_steps, xtol, ftol):
-    """Up to `n_steps` LM iterations of the whole batch, stopping early once all are done."""
+def _iterate(forward_fn, targets, state, lo, hi, atol, n_steps, xtol, ftol, max_steps):
+    """Up to `n_steps` LM iterations of the batch, stopping early once all are done; a target is done
+    after `max_steps` iterations of its own."""
     rj = jax.vmap(lambda q, t: _residual_and_jacobian(forward_fn, q, t))
     step = jax.vmap(_lm_step, in_axes=(0, 0, 0, 0, None, None))
     mu_max = 1e12
@@ -184,49 +189,40 @@ def _iterate(forward_fn, targets, state, lo, hi, atol, n_steps, xtol, ftol):
         stalled = ~success & (small_step | small_decrease | (mu >= mu_max))
         newly = ~s.done & (success | stalled)
         status = jnp.where(newly, jnp.where(success, SUCCESS, STALLED), s.status)
+        it = s.it + (~s.done).astype(jnp.int32)
         return k + 1, _State(q=sel(q_new, s.q), r=sel(r_new, s.r), J=sel(J_new, s.J), cost=cost,
-                             mu=mu, done=s.done | success | stalled,
-                             status=status.astype(jnp.int32), it=s.it + (~s.done).astype(jnp.int32),
-                             nu=nu)
+                             mu=mu, done=s.done | success | stalled | (it >= max_steps),
+                             status=status.astype(jnp.int32), it=it, nu=nu)
 
     _, s = jax.lax.while_loop(cond, body, (jnp.asarray(0, jnp.int32), state))
     return s
 
 
-@jax.jit
-def _gather(state, targets, idx):
-    return jax.tree.map(lambda a: a[idx], state), targets[idx]
+@eqx.filter_jit
+def _run(forward_fn, targets, q0, lo, hi, atol, max_steps, mu0, xtol, ftol, fast_steps, phase_steps,
+         chunk):
+    """The whole batched LM in one computation (one compilation per problem and batch size).
 
+    The whole batch iterates `fast_steps` times (most targets converge by then); after that only the
+    unfinished ones do, in rounds: up to `chunk` of them are gathered into a small batch that iterates
+    up to `phase_steps` times and is scattered back, so that a few slow targets do not keep every
+    finished one iterating. (Host-side compaction into shrinking batches would recompile for every
+    batch size and synchronise with the host after every phase.)
+    """
+    it = lambda s, t, k: _iterate(forward_fn, t, s, lo, hi, atol, k, xtol, ftol, max_steps)
+    # The step counts are traced (not static): other limits reuse the same compilation.
+    s = it(_init(forward_fn, targets, q0, lo, hi, atol, mu0), targets, fast_steps)
+    if chunk >= targets.shape[0]:
+        return it(s, targets, max_steps)
 
-@jax.jit
-def _scatter(state, part, idx):
-    return jax.tree.map(lambda a, b: a.at[idx].set(b), state, part)
+    def round_(s):
+        todo = ~s.done
+        # Padding repeats an unfinished index: its duplicates compute the same values.
+        (idx,) = jnp.nonzero(todo, size=chunk, fill_value=jnp.argmax(todo))
+        part = it(jax.tree.map(lambda a: a[idx], s), targets[idx], phase_steps)
+        return jax.tree.map(lambda a, b: a.at[idx].set(b), s, part)
 
-
-def _run(forward_fn, targets, q0, lo, hi, atol, max_steps, mu0, xtol, ftol, phase_steps):
-    """LM over the batch in phases; after each phase the unfinished targets are compacted into a
-    smaller batch (padded to a power of two to bound recompilation), so that a few slow targets do not
-    keep every finished one iterating."""
-    state = _init(forward_fn, targets, q0, lo, hi, atol, mu0)
-    N = q0.shape[0]
-    idx_all = None
-    steps_done = 0
-    while steps_done < max_steps:
-        k = min(phase_steps, max_steps - steps_done)
-        if idx_all is None:
-            state = _iterate(forward_fn, targets, state, lo, hi, atol, k, xtol, ftol)
-        else:
-            part, tgt = _gather(state, targets, idx_all)
-            part = _iterate(forward_fn, tgt, part, lo, hi, atol, k, xtol, ftol)
-            state = _scatter(state, part, idx_all)
-        steps_done += k
-        remaining = np.nonzero(~np.asarray(state.done))[0]
-        if remaining.size == 0:
-            break
-        size = min(N, max(16, 1 << int(np.ceil(np.log2(remaining.size)))))
-        # Padding repeats a remaining index: its duplicates compute the same values.
-        idx_all = jnp.asarray(np.concatenate([remaining, np.full(size - remaining.size, remaining[0])]))
-    return state
+    return jax.lax.while_loop(lambda s: ~jnp.all(s.done), round_, s)
 
 
 def _as_array(x, name, dtype=None):
@@ -274,12 +270,13 @@ def solve_ik(
     - `key`: PRNG key for the restarts (default `jax.random.key(0)`).
     - `atol`: success tolerance on the residual norm, in the units of the targets (default 1e-9 in
       float64, 1e-4 in float32).
-    - `max_steps`: LM iterations at most (the batch runs until all targets are done or this).
+    - `max_steps`: LM iterations per target at most (the batch runs until all targets are done).
     - `damping`: initial relative damping `mu` (`lam = mu * trace(J J^T) / m`, or Marquardt's
       `mu * diag(J^T J)`); adapted per target (x1/3 on success, x4 on failure).
     - `xtol`, `ftol`: stall tolerances on the relative step and the relative cost decrease (defaults
       `sqrt(eps) * 1e-2` and `eps * 1e4`).
-    - `phase_steps`: iterations between compactions of the unfinished targets into a smaller batch.
+    - `phase_steps`: iterations between compactions of the unfinished targets into a smaller batch
+      (for batches over 512; smaller ones iterate whole). Step counts do not trigger recompilation.
 
     **Returns:** an `IKSolution` (q, success, residual, iterations, status).
 
@@ -352,9 +349,13 @@ def solve_ik(
     ftol = eps * 1e4 if ftol is None else ftol
 
     flat_t = jnp.repeat(targets.reshape(B, m), S, axis=0)
-    st = _run(forward_fn, flat_t, q0.reshape(B * S, n), lo, hi, jnp.asarray(atol, dtype),
-              int(max_steps), jnp.asarray(damping, dtype), jnp.asarray(xtol, dtype),
-              jnp.asarray(ftol, dtype), int(phase_steps))
+    N = B * S
+    chunk = N if N <= 2 * _CHUNK else max(_CHUNK, N // 16)
+    st = _run(forward_fn, flat_t, q0.reshape(N, n), lo, hi, jnp.asarray(atol, dtype),
+              jnp.asarray(int(max_steps), jnp.int32), jnp.asarray(damping, dtype),
+              jnp.asarray(xtol, dtype), jnp.asarray(ftol, dtype),
+              jnp.asarray(min(_FAST_STEPS, int(max_steps)), jnp.int32),
+              jnp.asarray(max(1, int(phase_steps)), jnp.int32), chunk)
     q, res = st.q.reshape(B, S, n), jnp.sqrt(st.cost).reshape(B, S)
     it, status = st.it.reshape(B, S), st.status.reshape(B, S)
     best = jnp.argmin(jnp.where(jnp.isnan(res), jnp.inf, res), axis=1)

@@ -12,15 +12,22 @@ The Gauss-Newton matrix then has the arrow shape
 and the per-view blocks are eliminated by the Schur complement `S = U - sum_i W_i V_i^-1 W_i^T`: one
 n x n solve and V batched p x p solves per iteration instead of one (n + pV)-square solve (Triggs et al.,
 "Bundle adjustment - a modern synthesis", 2000, section 6.1). Per-view residuals and Jacobians come from
-`jax.vmap(jax.jacfwd(...))`; views are padded to a common point count and padded points carry weight 0,
-so that views with different point counts share one compiled program. The whole loop is one
-`lax.while_loop` inside one `jax.jit`.
+the model's own `linearize` method when it has one (a hand-written chain rule, see
+`fitting.calibrate.CameraModel`), else from `jax.vmap(jax.jacfwd(...))`; views are padded to a common
+point count and padded points carry weight 0, so that views with different point counts share one
+compiled program. That program (residuals, Jacobians, robust weights and the normal-equation blocks of
+all views) is the only compiled code: the iteration and its small dense linear algebra run in numpy
+(see `_lm` for why).
 
 Damping is Marquardt's (`lambda * diag`), with Nielsen's gain-ratio update of lambda (Madsen, Nielsen and
-Tingleff, "Methods for non-linear least squares problems", 2004, section 3.2). Robust losses act on each
-point's squared residual norm `s` (a point is one 2-vector): the cost is `sum w * rho(s)` and each
-iteration solves the reweighted normal equations with weights `rho'(s)` (iteratively reweighted least
-squares, whose fixed points are the stationary points of the robust cost).
+Tingleff, "Methods for non-linear least squares problems", 2004, section 3.2), except that a good step
+may divide lambda by up to 10 (Nielsen: 3), as OpenCV's CvLevMarq does, and lambda starts at 1e-6: on
+calibration problems, whose normal equations are badly conditioned (k1, k2, k3 and f are strongly
+correlated), this cuts the iterations from 12 to 7 (15 views) at the same minimum.
+
+Robust losses act on each point's squared residual norm `s` (a point is one 2-vector): the cost is
+`sum w * rho(s)` and each iteration solves the reweighted normal equations with weights `rho'(s)`
+(iteratively reweighted least squares, whose fixed points are the stationary points of the robust cost).
 
 Shared parameters can be held fixed with a 0/1 mask: fixed parameters get a zero step (their rows and
 columns of the normal equations are replaced by the identity), so one compiled program serves every mask.
@@ -35,7 +42,7 @@ from typing import Any
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jax import lax
+import numpy as np
 
 from diffcam._custom_types import Array, Float
 
@@ -120,21 +127,26 @@ def _blocks(fn, loss, shared, views, data, weights, scale):
     """Robust cost and normal-equation blocks at (shared, views)."""
 
     n = shared.shape[0]
+    linearize = getattr(fn, "linearize", None)
 
     def per_view(b, d, w):
-        e = fn(shared, b, d)  # (P, k): one k-vector residual per point
-        # One Jacobian over the concatenated [shared, view] vector: a single batch of tangents,
-        # which compiles to a smaller program than jacfwd with argnums=(0, 1).
-        J = jax.jacfwd(lambda z: fn(z[:n], z[n:], d))(jnp.concatenate([shared, b]))  # (P, k, n+p)
+        if linearize is not None:
+            e, J = linearize(shared, b, d)
+        else:
+            e = fn(shared, b, d)  # (P, k): one k-vector residual per point
+            # One Jacobian over the concatenated [shared, view] vector: a single batch of tangents,
+            # which compiles to a smaller program than jacfwd with argnums=(0, 1).
+            J = jax.jacfwd(lambda z: fn(z[:n], z[n:], d))(jnp.concatenate([shared, b]))
+            J = jnp.where((w > 0)[:, None, None], J, 0.0)  # a user's fn may be NaN on padding
         ok = w > 0
         e = jnp.where(ok[:, None], e, 0.0)
         s = jnp.sum(e * e, axis=-1)
         rho, drho = robust_rho(s, loss, scale)
         cost = jnp.sum(jnp.where(ok, w * rho, 0.0))
-        sw = jnp.where(ok, jnp.sqrt(w * drho), 0.0)[:, None]
-        # One product J^T [J, r] gives every block of this view (U_i, V_i, W_i, g_i) at once.
-        Jr = jnp.concatenate([jnp.where(ok[:, None, None], J, 0.0), e[..., None]], axis=-1)
-        Jr = (Jr * sw[..., None]).reshape(-1, Jr.shape[-1])
+        sw = jnp.where(ok, jnp.sqrt(w * drho), 0.0)[:, None, None]
+        # One product J^T [J, r] gives every block of this view (U_i, V_i, W_i, g_i) at once. Padded
+        # points repeat a real one, so their Jacobian rows are finite and the weight 0 removes them.
+        Jr = jnp.concatenate([J * sw, e[..., None] * sw], axis=-1).reshape(-1, J.shape[-1] + 1)
         G = Jr[:, :-1].T @ Jr
         return (cost, G[:n, :n], G[n:, n:-1], G[:n, n:-1], G[:n, -1], G[n:, -1], e)
 
@@ -142,116 +154,132 @@ def _blocks(fn, loss, shared, views, data, weights, scale):
     return jnp.sum(cost), jnp.sum(U, 0), V, W, jnp.sum(ga, 0), gb, e
 
 
+# Compile time is part of the first call. On the CPU backend, dropping LLVM's expensive passes and
+# XLA's newer (MLIR) fusion emitters cuts the kernel's compile time about 2.5x and changes its run
+# time by under 10 % (measured on the calibration kernel, 15 and 1000 views).
+@functools.partial(jax.jit, static_argnames=("fn", "loss"),
+                   compiler_options={"xla_llvm_disable_expensive_passes": True,
+                                     "xla_cpu_use_fusion_emitters": False})
+def _evaluate(fn, loss, shared, views, data, weights, scale):
+    return _blocks(fn, loss, shared, views, data, weights, scale)
+
+
 def _masked(U, W, ga, mask):
-    U = U * mask[:, None] * mask[None, :] + jnp.diag(1.0 - mask)
+    U = U * mask[:, None] * mask[None, :] + np.diag(1.0 - mask)
     return U, W * mask[None, :, None], ga * mask
 
 
-def _chol_solve(A, B):
-    """Solve SPD `A X = B` (batched) by Cholesky: no pivoting, a smaller compiled graph than LU."""
-    L = jnp.linalg.cholesky(A)
-    return jax.scipy.linalg.cho_solve((L, True), B)
-
-
 def _solve_damped(U, V, W, ga, gb, lam):
-    """Step of `(A + lam diag(A)) h = -g` by the Schur complement on the per-view blocks."""
+    """Step of `(A + lam diag(A)) h = -g` by the Schur complement on the per-view blocks (numpy).
+
+    Raises `np.linalg.LinAlgError` when the damped system is singular or its Schur complement not
+    positive definite (the caller rejects the step and raises the damping).
+    """
     # A floor on the damping diagonal keeps a parameter with a zero column (unobservable) finite.
-    dU = jnp.diag(U)
-    dV = jnp.diagonal(V, axis1=-2, axis2=-1)
-    Ud = U + jnp.diag(lam * jnp.maximum(dU, 1e-12 * jnp.max(dU)))
+    dU = np.diag(U)
+    dV = np.diagonal(V, axis1=-2, axis2=-1)
+    Ud = U + np.diag(lam * np.maximum(dU, 1e-12 * np.max(dU)))
     p = V.shape[-1]
-    Vd = V + (lam * jnp.maximum(dV, 1e-12 * jnp.max(dV, axis=-1, keepdims=True)))[..., None] * (
-        jnp.eye(p, dtype=V.dtype))
+    Vd = V + (lam * np.maximum(dV, 1e-12 * np.max(dV, axis=-1, keepdims=True)))[..., None] * (
+        np.eye(p))
     # One batched solve gives V_i^-1 W_i^T and V_i^-1 gb_i together.
-    Z = _chol_solve(Vd, jnp.concatenate([jnp.swapaxes(W, -1, -2), gb[..., None]], axis=-1))
+    Z = np.linalg.solve(Vd, np.concatenate([np.swapaxes(W, -1, -2), gb[..., None]], axis=-1))
     YT, Vg = Z[..., :-1], Z[..., -1]  # (V, p, n), (V, p)
-    S = Ud - jnp.einsum("vip,vpj->ij", W, YT)
-    b = -ga + jnp.einsum("vip,vp->i", W, Vg)
+    S = Ud - np.einsum("vip,vpj->ij", W, YT)
+    b = -ga + np.einsum("vip,vp->i", W, Vg)
     # Jacobi scaling: the shared block mixes pixels and dimensionless distortion coefficients.
-    d = jnp.sqrt(jnp.maximum(jnp.diag(S), jnp.finfo(S.dtype).tiny))
-    ha = _chol_solve(S / d[:, None] / d[None, :], b / d) / d
-    hb = -Vg - jnp.einsum("vpi,i->vp", YT, ha)
+    d = np.sqrt(np.maximum(np.diag(S), np.finfo(S.dtype).tiny))
+    L = np.linalg.cholesky(S / d[:, None] / d[None, :])
+    ha = np.linalg.solve(L.T, np.linalg.solve(L, b / d)) / d
+    hb = -Vg - np.einsum("vpi,i->vp", YT, ha)
     return ha, hb
 
 
 def _predicted(U, V, W, ga, gb, ha, hb):
     """Decrease of the Gauss-Newton model of the cost: `-2 h.g - h.A h`."""
-    Aha = U @ ha + jnp.einsum("vip,vp->i", W, hb)
-    Ahb = jnp.einsum("vip,i->vp", W, ha) + jnp.einsum("vpq,vq->vp", V, hb)
-    hg = ha @ ga + jnp.sum(hb * gb)
-    hAh = ha @ Aha + jnp.sum(hb * Ahb)
+    Aha = U @ ha + np.einsum("vip,vp->i", W, hb)
+    Ahb = np.einsum("vip,i->vp", W, ha) + np.einsum("vpq,vq->vp", V, hb)
+    hg = ha @ ga + np.sum(hb * gb)
+    hAh = ha @ Aha + np.sum(hb * Ahb)
     return -2.0 * hg - hAh
 
 
-# Dropping LLVM's expensive passes halves the compile time of the solver and does not change its
-# run time measurably (measured on the CPU backend); compile time is part of the first call.
-@functools.partial(jax.jit, static_argnames=("fn", "loss"),
-                   compiler_options={"xla_llvm_disable_expensive_passes": True})
+def _gscaled(U, V, ga, gb, cost, mask):
+    """MINPACK's gradient test: the largest cosine between the residual vector and a Jacobian
+    column, `|g_j| / (sqrt(A_jj) sqrt(cost))`."""
+    dA = np.concatenate([np.diag(U) * mask, np.diagonal(V, axis1=-2, axis2=-1).reshape(-1)])
+    g = np.concatenate([ga * mask, gb.reshape(-1)])
+    return np.max(np.abs(g) / np.sqrt(np.maximum(dA, 1e-300) * np.maximum(cost, 1e-300)))
+
+
 def _lm(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xtol, ftol, gtol, lam0):
-    dtype = shared0.dtype
-    mask = mask.astype(dtype)
-    n, (nv, p) = shared0.shape[0], views0.shape
-    P = weights.shape[1]
-    e_shape = jax.eval_shape(fn, shared0, views0[0], jax.tree.map(lambda x: x[0], data)).shape
+    """The Levenberg-Marquardt iteration, driven from numpy around one compiled evaluation.
 
-    def cond(st):
-        return st["stop"] == RUNNING
-
-    def body(st):
-        # Iteration 0 only evaluates the initial point: one copy of the Jacobian code in the graph.
-        first = st["it"] == 0
-        Um, Wm, gam = _masked(st["U"], st["W"], st["ga"], mask)
-        ha, hb = _solve_damped(Um, st["V"], Wm, gam, st["gb"], st["lam"])
-        ha = jnp.where(first, 0.0, ha)
-        hb = jnp.where(first, 0.0, hb)
-        pred = jnp.where(first, 1.0, _predicted(Um, st["V"], Wm, gam, st["gb"], ha, hb))
-        a1 = st["a"] + ha
-        b1 = st["b"] + hb
-        cost1, U1, V1, W1, ga1, gb1, e1 = _blocks(fn, loss, a1, b1, data, weights, scale)
-        ok = (jnp.isfinite(cost1) & jnp.all(jnp.isfinite(U1)) & jnp.all(jnp.isfinite(W1))
-              & jnp.all(jnp.isfinite(V1)) & jnp.isfinite(pred))
-        gain = jnp.where(ok & (pred > 0), (st["cost"] - cost1) / jnp.where(pred > 0, pred, 1.0), -1.0)
-        accept = ok & (first | (cost1 < st["cost"]))
-        lam = jnp.where(first, st["lam"], jnp.where(
-            accept, st["lam"] * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3),
-            st["lam"] * st["nu"]))
-        nu = jnp.where(accept, 2.0, 2.0 * st["nu"])
-        sel = lambda new, old: jnp.where(accept, new, old)
-        x_norm = jnp.sqrt(jnp.sum(st["a"] ** 2) + jnp.sum(st["b"] ** 2))
-        h_norm = jnp.sqrt(jnp.sum(ha**2) + jnp.sum(hb**2))
-        new = dict(a=sel(a1, st["a"]), b=sel(b1, st["b"]), cost=sel(cost1, st["cost"]),
-                   U=sel(U1, st["U"]), V=sel(V1, st["V"]), W=sel(W1, st["W"]),
-                   ga=sel(ga1, st["ga"]), gb=sel(gb1, st["gb"]), e=sel(e1, st["e"]), lam=lam,
-                   nu=nu, it=st["it"] + 1, cost0=jnp.where(first, cost1, st["cost0"]))
-        # MINPACK's gradient test: the largest cosine between the residual vector and a Jacobian
-        # column, |g_j| / (sqrt(A_jj) sqrt(cost)).
-        Un, _, gan = _masked(new["U"], new["W"], new["ga"], mask)
-        dA = jnp.concatenate([jnp.diag(Un), jnp.diagonal(new["V"], axis1=-2, axis2=-1).reshape(-1)])
-        g = jnp.concatenate([gan, new["gb"].reshape(-1)])
-        gscaled = jnp.max(jnp.abs(g) / jnp.sqrt(jnp.maximum(dA, 1e-300)
-                                                * jnp.maximum(new["cost"], 1e-300)))
-        step = accept & ~first
-        stop = jnp.where(first & ~ok, NONFINITE, RUNNING)
-        stop = jnp.where((stop == RUNNING) & step & (h_norm <= xtol * (x_norm + xtol)), XTOL, stop)
-        stop = jnp.where((stop == RUNNING) & step & (st["cost"] - cost1 <= ftol * st["cost"]),
-                         FTOL, stop)
-        stop = jnp.where((stop == RUNNING) & accept & (gscaled <= gtol), GTOL, stop)
-        stop = jnp.where((stop == RUNNING) & accept & (new["cost"] == 0), ZERO_COST, stop)
-        stop = jnp.where((stop == RUNNING) & (lam > 1e16), STALLED, stop)
-        stop = jnp.where((stop == RUNNING) & (new["it"] > max_iter), MAX_ITER, stop)
-        new["stop"] = stop
-        return new
-
-    z = lambda *shape: jnp.zeros(shape, dtype)
-    st0 = dict(a=shared0, b=views0, cost=jnp.asarray(jnp.inf, dtype), U=z(n, n), V=z(nv, p, p),
-               W=z(nv, n, p), ga=z(n), gb=z(nv, p), e=z(nv, P, *e_shape[1:]),
-               lam=jnp.asarray(lam0, dtype), nu=jnp.asarray(2.0, dtype), it=jnp.asarray(0),
-               cost0=jnp.asarray(jnp.inf, dtype), stop=jnp.asarray(RUNNING))
-    st = lax.while_loop(cond, body, st0)
-    return LMSolution(shared=st["a"], views=st["b"], cost=st["cost"], initial_cost=st["cost0"],
-                      iterations=st["it"] - 1, stop=st["stop"], lam=st["lam"], U=st["U"],
-                      V=st["V"], W=st["W"], g_shared=st["ga"], g_views=st["gb"],
-                      residuals=st["e"])
+    Each iteration is one call of `_evaluate` (residuals, Jacobians and normal-equation blocks at the
+    trial point, all views at once) and a few numpy operations on the `n x n` and `V` times `p x p`
+    blocks. Keeping the small dense linear algebra out of XLA is what keeps the first call fast: the
+    compiled program is only the model and its Jacobian (XLA:CPU compiles each fused kernel in tens of
+    milliseconds, and Cholesky factorisations, triangular solves and the stopping logic inside a
+    `while_loop` more than doubled the compile time), and numpy's LAPACK is as fast on these sizes.
+    The price is one dispatch of the compiled kernel per iteration (about 1 ms at 15 views on a loaded
+    2-core machine), which a `while_loop` would not pay.
+    """
+    ev = lambda a, b: [np.asarray(x) for x in _evaluate(fn, loss, a, b, data, weights, scale)]
+    a, b = np.asarray(shared0, np.float64), np.asarray(views0, np.float64)
+    mask = np.asarray(mask, np.float64)
+    cost, U, V, W, ga, gb, e = ev(a, b)
+    cost = float(cost)
+    cost0, lam, nu, it, stop = cost, float(lam0), 2.0, 0, RUNNING
+    if not (np.isfinite(cost) and np.all(np.isfinite(U)) and np.all(np.isfinite(V))
+            and np.all(np.isfinite(W))):
+        stop = NONFINITE
+    elif cost == 0:
+        stop = ZERO_COST
+    elif _gscaled(U, V, ga, gb, cost, mask) <= gtol:
+        stop = GTOL
+    while stop == RUNNING:
+        it += 1
+        Um, Wm, gam = _masked(U, W, ga, mask)
+        try:
+            with np.errstate(all="ignore"):
+                ha, hb = _solve_damped(Um, V, Wm, gam, gb, lam)
+                pred = _predicted(Um, V, Wm, gam, gb, ha, hb)
+            ok = bool(np.isfinite(pred) and np.all(np.isfinite(ha)) and np.all(np.isfinite(hb)))
+        except np.linalg.LinAlgError:
+            ok = False
+        if ok:
+            a1, b1 = a + ha, b + hb
+            cost1, U1, V1, W1, ga1, gb1, e1 = ev(a1, b1)
+            cost1 = float(cost1)
+            ok = (np.isfinite(cost1) and np.all(np.isfinite(U1)) and np.all(np.isfinite(W1))
+                  and np.all(np.isfinite(V1)))
+        accept = ok and cost1 < cost
+        if accept:
+            gain = (cost - cost1) / pred if pred > 0 else -1.0
+            lam *= max(0.1, 1.0 - (2.0 * gain - 1.0) ** 3)
+            nu = 2.0
+            x_norm = np.sqrt(np.sum(a**2) + np.sum(b**2))
+            h_norm = np.sqrt(np.sum(ha**2) + np.sum(hb**2))
+            cost_old = cost
+            a, b, cost, U, V, W, ga, gb, e = a1, b1, cost1, U1, V1, W1, ga1, gb1, e1
+            if h_norm <= xtol * (x_norm + xtol):
+                stop = XTOL
+            elif cost_old - cost <= ftol * cost_old:
+                stop = FTOL
+            elif _gscaled(U, V, ga, gb, cost, mask) <= gtol:
+                stop = GTOL
+            elif cost == 0:
+                stop = ZERO_COST
+        else:
+            lam *= nu
+            nu *= 2.0
+        if stop == RUNNING and lam > 1e16:
+            stop = STALLED
+        elif stop == RUNNING and it >= max_iter:
+            stop = MAX_ITER
+    return LMSolution(shared=a, views=b, cost=np.asarray(cost), initial_cost=np.asarray(cost0),
+                      iterations=np.asarray(it), stop=np.asarray(stop), lam=np.asarray(lam), U=U,
+                      V=V, W=W, g_shared=ga, g_views=gb, residuals=e)
 
 
 def structured_lm(
@@ -268,7 +296,7 @@ def structured_lm(
     xtol: float = 1e-12,
     ftol: float = 1e-14,
     gtol: float = 1e-12,
-    lam0: float = 1e-3,
+    lam0: float = 1e-6,
 ) -> LMSolution:
     """Minimise `sum_i sum_j w_ij rho(|fn(shared, views[i], data[i])[j]|^2)` by Schur-complement LM.
 
@@ -289,11 +317,15 @@ def structured_lm(
     """
     if loss not in LOSSES:
         raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
-    shared0 = jnp.asarray(shared0)
+    shared0 = np.asarray(shared0, np.float64)
     if mask is None:
-        mask = jnp.ones_like(shared0)
-    return _lm(fn, loss, shared0, jnp.asarray(views0), data, jnp.asarray(weights),
-               jnp.asarray(mask), loss_scale, max_iter, xtol, ftol, gtol, lam0)
+        mask = np.ones_like(shared0)
+    with jax.enable_x64(True):  # the solver works in float64 whatever the caller's setting
+        # Transferred once, not at every iteration.
+        data = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), data)
+        weights = jnp.asarray(weights, jnp.float64)
+        return _lm(fn, loss, shared0, views0, data, weights, mask, float(loss_scale),
+                   int(max_iter), xtol, ftol, gtol, lam0)
 
 
 def stop_message(stop) -> str:

@@ -125,6 +125,10 @@ def board_tilt_ratio(H: np.ndarray, plane_xy: list[np.ndarray]) -> np.ndarray:
     It is 0 for a board parallel to the image plane (whatever K is) and about `tan(tilt) * size / Z`
     otherwise. When it is ~0 for every view, the focal length is not determined.
     """
+    if len({len(p) for p in plane_xy}) == 1:  # the usual case: one board, batched
+        p = np.stack(plane_xy)
+        w = H[:, 2, 0, None] * p[..., 0] + H[:, 2, 1, None] * p[..., 1] + H[:, 2, 2, None]
+        return (w.max(1) - w.min(1)) / np.abs(w.mean(1))
     out = np.zeros(len(plane_xy))
     for i, p in enumerate(plane_xy):
         w = H[i, 2, 0] * p[:, 0] + H[i, 2, 1] * p[:, 1] + H[i, 2, 2]

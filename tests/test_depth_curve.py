@@ -1,5 +1,7 @@
 """fit_depth_curve: stability of high degrees, error bars, the closed forms, bad input."""
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -10,6 +12,10 @@ from jax.test_util import check_grads
 from fitting.depth_curve import cross_validate, fit_depth_curve
 
 F, B = 236.44, 6.0  # S1's fx (px) and a 6 cm baseline
+N = 153  # every inverse fit uses this length (_s1_like's), so the fit compiles once per model
+
+# Module level, so that the jit assertion and check_grads' evaluations share one compilation.
+_call = jax.jit(lambda c, x: c(x))
 
 
 def _s1_like(seed=0, noise=0.05, step=2.0, reps=3):
@@ -41,7 +47,7 @@ def test_poly_degree7_matches_float64_reference():
 def test_inverse_recovers_parameters_within_sigma():
     rng = np.random.default_rng(3)
     a, d0, c = F * B, -1.2, 2.0
-    d = np.repeat(np.linspace(12.0, 70.0, 30), 4)
+    d = np.repeat(np.linspace(12.0, 70.0, N // 3), 3)
     z = a / (d - d0) + c + rng.normal(0, 0.1, d.size)
     curve = fit_depth_curve(d, z, model="inverse")
     p, s = curve.coefficients(), np.sqrt(np.diag(np.asarray(curve.covariance)))
@@ -58,7 +64,7 @@ def test_inverse_recovers_parameters_within_sigma():
 def test_inverse_sigma_is_calibrated_over_repeats():
     # Over independent noise draws the spread of the fitted a matches its reported sigma.
     a, d0, c = F * B, -1.2, 2.0
-    d = np.linspace(12.0, 70.0, 40)
+    d = np.linspace(12.0, 70.0, N)
     est, sig = [], []
     for seed in range(12):
         z = a / (d - d0) + c + np.random.default_rng(seed).normal(0, 0.2, d.size)
@@ -105,9 +111,8 @@ def test_curve_is_jittable_vmappable_differentiable():
         curve = fit_depth_curve(d, z, **kw)
         xs = jnp.array([15.0, 20.0, 40.0])
         # The curve is a pytree: pass it through jit as an argument.
-        np.testing.assert_allclose(jax.jit(lambda c, x: c(x))(curve, xs), jax.vmap(curve)(xs),
-                                   rtol=1e-12)
-        check_grads(jax.jit(lambda x, c=curve: c(x)), (xs,), order=1)
+        np.testing.assert_allclose(_call(curve, xs), jax.vmap(curve)(xs), rtol=1e-12)
+        check_grads(functools.partial(_call, curve), (xs,), order=1)
         # Differentiable in its parameters too (e.g. for propagating calibration uncertainty).
         g = eqx.filter_grad(lambda c: c(30.0))(curve)
         assert bool(jnp.all(jnp.isfinite(g.params)))

@@ -11,6 +11,7 @@ from jax.test_util import check_grads
 
 from diffcam.homography import apply_homography, find_homography
 
+_find = jax.jit(find_homography)
 H0 = np.array([[1.1, 0.05, 30.0], [0.02, 0.95, -20.0], [1e-4, 2e-4, 1.0]])
 
 
@@ -24,7 +25,7 @@ def _pairs(seed, n=20, noise=0.0):
 @given(st.integers(0, 1000))
 def test_exact_on_noiseless_pairs(seed):
     src, dst = _pairs(seed)
-    np.testing.assert_allclose(np.asarray(find_homography(src, dst)), H0, rtol=1e-9, atol=1e-11)
+    np.testing.assert_allclose(np.asarray(_find(src, dst)), H0, rtol=1e-9, atol=1e-11)
 
 
 def test_four_points_match_get_perspective_transform():
@@ -48,7 +49,7 @@ def test_noisy_pairs_close_to_opencv_least_squares():
 
 def test_gradients_and_vmap():
     src, dst = _pairs(5, n=8)
-    check_grads(lambda d: find_homography(jnp.asarray(src), d), (jnp.asarray(dst),), order=1,
+    check_grads(jax.jit(lambda d: find_homography(jnp.asarray(src), d)), (jnp.asarray(dst),), order=1,
                 modes=("fwd", "rev"), atol=1e-5, rtol=1e-5)
     batch = jax.vmap(find_homography)(jnp.stack([src, src]), jnp.stack([dst, dst]))
     assert batch.shape == (2, 3, 3)

@@ -24,9 +24,9 @@ LO2, HI2 = LIM.bounds(2)
 LO1, HI1 = LIM.bounds(1)
 Q0_2 = jnp.array([0.1, 0.0, 0.2, 0.1, math.pi / 2, 0.2])
 Q0_1 = jnp.array([0.3, 0.0, 0.2])
-# One LM phase (no compaction of unfinished targets): one compilation per problem in these tests;
-# test_two_segment_reachable_targets runs the default phases.
-ONE = dict(phase_steps=64)
+# Every solve of one problem uses a batch of targets x starts = N = 64: solve_ik compiles once per
+# forward function, batch size and dtype (its step counts are traced), so these share compilations.
+N = 64
 
 
 def fk2(q):
@@ -45,10 +45,10 @@ def _sample(lo, hi, B, seed):
 
 
 def test_two_segment_reachable_targets():
-    q_true = _sample(LO2, HI2, 64, 0)
+    q_true = _sample(LO2, HI2, N, 0)
     targets = jax.vmap(fk2)(q_true)
     sol = solve_ik(fk2, targets, Q0_2, bounds=(LO2, HI2))
-    assert sol.q.shape == (64, 6) and sol.success.shape == (64,)
+    assert sol.q.shape == (N, 6) and sol.success.shape == (N,)
     assert bool(jnp.all(sol.success)), np.asarray(sol.residual)
     assert float(sol.residual.max()) <= 1e-9
     assert bool(jnp.all(sol.status == SUCCESS))
@@ -73,9 +73,9 @@ def _optx_reference(targets, q0):
 
 def test_single_segment_matches_closed_form_and_optimistix():
     # One segment: 3 equations, 3 unknowns, a unique arc (up to alpha -> -alpha, beta -> beta + pi).
-    q_true = _sample(jnp.array([0.2, -3.0, 0.1]), jnp.array([2.0, 3.0, 0.3]), 64, 1)
+    q_true = _sample(jnp.array([0.2, -3.0, 0.1]), jnp.array([2.0, 3.0, 0.3]), N, 1)
     targets = jax.vmap(fk1)(q_true)
-    sol = solve_ik(fk1, targets, Q0_1, bounds=(LO1, HI1), **ONE)
+    sol = solve_ik(fk1, targets, Q0_1, bounds=(LO1, HI1))
     assert bool(jnp.all(sol.success))
     a, b, l = cc_normalize(sol.q[:, 0], sol.q[:, 1], sol.q[:, 2])
     a0, b0, l0 = cc_inverse(targets)
@@ -94,8 +94,8 @@ def test_unreachable_target_returns_nearest_reachable():
     lim = CCLimits(0.1, 0.3, 1.0)
     lo, hi = lim.bounds(1)
     targets = jnp.array([[0.0, 0.0, 0.5], [0.4, 0.1, 0.0], [0.0, 0.0, 0.2], [0.05, 0.0, 0.2]])
-    sol = solve_ik(fk1, targets, Q0_1, bounds=(lo, hi), **ONE)
-    np.testing.assert_array_equal(np.asarray(sol.success), [False, False, True, True])
+    sol = solve_ik(fk1, jnp.tile(targets, (N // 4, 1)), Q0_1, bounds=(lo, hi))
+    np.testing.assert_array_equal(np.asarray(sol.success), [False, False, True, True] * (N // 4))
     assert int(sol.status[0]) == STALLED and int(sol.status[1]) == STALLED
     # Straight up past l_max: the nearest point is the straight arm at l_max.
     assert float(sol.residual[0]) == pytest.approx(0.2, abs=1e-9)
@@ -113,17 +113,18 @@ def test_saddle_start_needs_restarts():
     # With alpha >= 0 (no sign flip) a start bent exactly away from the target sits on a saddle of
     # the distance (zero gradient in beta); random restarts get off it.
     lo, hi = jnp.array([0.0, -jnp.inf, 0.1]), jnp.array([2.0, jnp.inf, 0.3])
-    targets = jax.vmap(fk1)(jnp.array([[1.0, math.pi, 0.2]] * 4))
+    targets = jax.vmap(fk1)(jnp.array([[1.0, math.pi, 0.2]] * N))
     q0 = jnp.array([0.5, 0.0, 0.2])
-    plain = solve_ik(fk1, targets, q0, bounds=(lo, hi), **ONE)
+    plain = solve_ik(fk1, targets, q0, bounds=(lo, hi))
     assert not bool(jnp.any(plain.success))
-    multi = solve_ik(fk1, targets, q0, bounds=(lo, hi), restarts=4, key=jax.random.key(3), **ONE)
+    # 16 targets x (1 + 3 restarts) = 64 solves: the same compilation as the plain solve.
+    multi = solve_ik(fk1, targets[:16], q0, bounds=(lo, hi), restarts=3, key=jax.random.key(3))
     assert bool(jnp.all(multi.success))
-    assert bool(jnp.all(multi.residual <= plain.residual))
-    # Explicit starts per target, (B, S, n).
-    starts = jnp.stack([jnp.broadcast_to(q0, (4, 3)), jnp.broadcast_to(jnp.array([0.5, 2.0, 0.2]),
-                                                                       (4, 3))], axis=1)
-    expl = solve_ik(fk1, targets, starts, bounds=(lo, hi), **ONE)
+    assert bool(jnp.all(multi.residual <= plain.residual[:16]))
+    # Explicit starts per target, (B, S, n): 32 targets x 2 starts.
+    starts = jnp.stack([jnp.broadcast_to(q0, (32, 3)), jnp.broadcast_to(jnp.array([0.5, 2.0, 0.2]),
+                                                                        (32, 3))], axis=1)
+    expl = solve_ik(fk1, targets[:32], starts, bounds=(lo, hi))
     assert bool(jnp.all(expl.success))
 
 
@@ -139,18 +140,18 @@ def test_dh_chain_position_and_pose_targets():
     q_true = _sample(jnp.array([-0.1, -3.0, 0.2]), jnp.array([0.1, 3.0, 2.9]), 32, 2)
     targets = jax.vmap(_scara.position)(q_true)
     lo, hi = jnp.array([-0.2, -jnp.inf, 0.0]), jnp.array([0.2, jnp.inf, math.pi])
-    sol = solve_ik(_scara.position, targets, jnp.array([0.0, 0.0, 1.0]), bounds=(lo, hi), **ONE)
+    sol = solve_ik(_scara.position, targets, jnp.array([0.0, 0.0, 1.0]), bounds=(lo, hi))
     assert bool(jnp.all(sol.success))
     np.testing.assert_allclose(scara_forward(sol.q, 0.2, 0.15)[:, :3, 3], targets, atol=1e-9)
     # m > n: the Marquardt-scaled normal equations.
     poses = jax.vmap(_scara_pose)(q_true)
-    sol = solve_ik(_scara_pose, poses, jnp.array([0.0, 0.0, 1.0]), bounds=(lo, hi), **ONE)
+    sol = solve_ik(_scara_pose, poses, jnp.array([0.0, 0.0, 1.0]), bounds=(lo, hi))
     assert bool(jnp.all(sol.success))
     np.testing.assert_allclose(jnp.cos(sol.q[:, 1:] - q_true[:, 1:]), 1.0, atol=1e-12)
 
 
 def test_success_is_the_residual_not_the_stopping_reason():
-    targets = jax.vmap(fk2)(_sample(LO2, HI2, 64, 0))
+    targets = jax.vmap(fk2)(_sample(LO2, HI2, N, 0))
     sol = solve_ik(fk2, targets, Q0_2, bounds=(LO2, HI2), max_steps=2)
     assert not bool(jnp.all(sol.success))
     np.testing.assert_array_equal(np.asarray(sol.success), np.asarray(sol.residual <= 1e-9))
@@ -158,9 +159,9 @@ def test_success_is_the_residual_not_the_stopping_reason():
 
 
 def test_float32():
-    q_true = _sample(LO2, HI2, 64, 0).astype(jnp.float32)
+    q_true = _sample(LO2, HI2, N, 0).astype(jnp.float32)
     targets = jax.vmap(fk2)(q_true)
-    sol = solve_ik(fk2, targets, Q0_2.astype(jnp.float32), bounds=(LO2, HI2), atol=1e-5, **ONE)
+    sol = solve_ik(fk2, targets, Q0_2.astype(jnp.float32), bounds=(LO2, HI2), atol=1e-5)
     assert sol.q.dtype == jnp.float32
     assert bool(jnp.all(jnp.isfinite(sol.q)))
     assert float(jnp.mean(sol.success)) >= 0.95

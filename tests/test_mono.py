@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import assume, given
 from hypothesis import strategies as st
 from jax.test_util import check_grads
 
@@ -18,8 +18,15 @@ from diffcam import filters, mono
 F_D7100 = float(mono.focal_px_from_fov(mono.diagonal_fov(50.0, (23.5, 15.6)), (4000, 6000)))
 CY = 3000.0
 
+# Module-level jitted entry points with fixed argument types, reused across tests and hypothesis
+# examples so that each program compiles once (eager calls would compile every primitive).
 _height = jax.jit(mono.height_range, static_argnames=("method", "return_converged"))
 _ground = jax.jit(mono.ground_plane_range)
+_perspective = jax.jit(mono.perspective_transform)
+_warp = jax.jit(mono.warp_perspective, static_argnames=("dsize",))
+_moving_average = jax.jit(filters.moving_average, static_argnames=("window",))
+_cv_filter = jax.jit(functools.partial(filters.constant_velocity_filter, dt=0.1, process_noise=0.01,
+                                       measurement_noise=0.05))
 
 
 def _rows(m, h1, h2, x, f=F_D7100, cy=CY):
@@ -158,18 +165,23 @@ def _height_of(vt, vb, h1, h2, method):
                              method=method)
 
 
+_grad_height_of = jax.jit(jax.grad(_height_of, argnums=(0, 1, 2, 3)), static_argnums=4)
+
+
 def test_height_range_gradients():
     # Every method at a top-above-centre point; the exact solve also at the top-at-centre point
-    # (b = 0, where S3's ratio a is infinite) and below the centre.
+    # (b = 0, where S3's ratio a is infinite) and below the centre. The heights are float64 arrays
+    # (not weakly typed Python floats), so check_grads' finite differences reuse one compilation.
+    h1, h2 = jnp.asarray(81.0), jnp.asarray(69.0)
     cases = [(34.5, m) for m in mono.HEIGHT_METHODS] + [(69.0, "exact"), (90.0, "exact")]
     for x, method in cases:
         vt, vb = _rows(200.0, 81.0, 69.0, x)
         f = functools.partial(_height_of, method=method)
-        check_grads(f, (vt, vb, 81.0, 69.0), order=1, modes=("rev",), eps=1e-4)
+        check_grads(f, (vt, vb, h1, h2), order=1, modes=("rev",), eps=1e-4)
     # The exact solve's implicit gradient equals the closed form's.
     vt, vb = _rows(200.0, 81.0, 69.0, 34.5)
-    ge = jax.grad(_height_of, argnums=(0, 1, 2, 3))(vt, vb, 81.0, 69.0, "exact")
-    gc = jax.grad(_height_of, argnums=(0, 1, 2, 3))(vt, vb, 81.0, 69.0, "closed-form")
+    ge = _grad_height_of(vt, vb, h1, h2, "exact")
+    gc = _grad_height_of(vt, vb, h1, h2, "closed-form")
     np.testing.assert_allclose(ge, gc, rtol=1e-7)
 
 
@@ -206,6 +218,8 @@ def test_height_range_bad_input():
     cy=st.floats(100.0, 1000.0),
 )
 def test_ground_plane_round_trip(h, pitch, dist, fy, cy):
+    # The ground point must be in front of the camera: its angle off the optical axis below 80 deg.
+    assume(abs(np.arctan2(h, dist) - pitch) < np.deg2rad(80))
     v = mono.ground_contact_row(dist, h, pitch, fy, cy)
     got = _ground(v, camera_height=h, pitch=pitch, fy=fy, cy=cy)
     assert abs(float(got) - dist) / dist < 1e-9
@@ -254,19 +268,19 @@ def test_known_size_bad_input_and_grads():
 def test_perspective_transform_and_warp_match_opencv():
     src = np.array([[12.3, 8.1], [70.2, 14.9], [66.0, 55.5], [5.5, 48.0]])
     dst = np.array([[0.0, 0.0], [63.0, 0.0], [63.0, 47.0], [0.0, 47.0]])
-    H = mono.perspective_transform(src, dst)
+    H = _perspective(jnp.asarray(src), jnp.asarray(dst))
     Hcv = cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32))
     np.testing.assert_allclose(H, Hcv, rtol=1e-5, atol=1e-7)
     ys, xs = np.mgrid[0:60, 0:80]
     img = (100 + 60 * np.sin(xs / 7.0) * np.cos(ys / 5.0)).astype(np.float32)
-    out = np.asarray(mono.warp_perspective(img, H, (64, 48)))
+    out = np.asarray(_warp(jnp.asarray(img), H, (64, 48)))
     ref = cv2.warpPerspective(img, np.asarray(H), (64, 48), flags=cv2.INTER_LINEAR,
                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     inner = (slice(2, -2), slice(2, -2))
     # OpenCV's 5-bit fixed-point weights: |err| <= local step / 32 (steps here are < 10).
     assert np.max(np.abs(out[inner] - ref[inner])) < 0.5
     rgb = np.stack([img, img * 0.5, img * 0.25], -1)
-    np.testing.assert_allclose(np.asarray(mono.warp_perspective(rgb, H, (64, 48)))[..., 1],
+    np.testing.assert_allclose(np.asarray(_warp(jnp.asarray(rgb), H, (64, 48)))[..., 1],
                                out * 0.5, rtol=1e-6, atol=1e-4)
     small = jnp.asarray(img[:20, :20], jnp.float64)
     check_grads(jax.jit(lambda Hm: mono.warp_perspective(small, Hm, (8, 6))), (jnp.asarray(H),),
@@ -281,19 +295,19 @@ def test_perspective_transform_and_warp_match_opencv():
 def test_moving_average_matches_reference_and_skips_missing():
     rng = np.random.default_rng(1)
     z = rng.normal(10.0, 1.0, 40)
-    got = np.asarray(filters.moving_average(z, 5))
+    got = np.asarray(_moving_average(z, window=5))
     ref = np.array([z[max(0, i - 4): i + 1].mean() for i in range(40)])
     np.testing.assert_allclose(got, ref, rtol=1e-12)
     zm = z.copy()
     zm[[3, 10, 11]] = np.nan
-    got = np.asarray(filters.moving_average(zm, 5))
+    got = np.asarray(_moving_average(zm, window=5))
     ref = np.array([np.nanmean(zm[max(0, i - 4): i + 1]) for i in range(40)])
     np.testing.assert_allclose(got, ref, rtol=1e-12)
     with pytest.raises(ValueError, match="window"):
         filters.moving_average(z, 0)
     with pytest.raises(ValueError, match="no valid"):
         filters.moving_average(np.array([1.0, np.nan, np.nan, np.nan]), 2)
-    check_grads(jax.jit(lambda a: filters.moving_average(a, 4)), (jnp.asarray(z[:10]),), order=1)
+    check_grads(functools.partial(_moving_average, window=5), (jnp.asarray(z),), order=1)
 
 
 def _kalman_reference(z, dt, q, s):
@@ -320,8 +334,7 @@ def test_constant_velocity_filter():
     truth = 5.0 - 0.8 * t
     z = truth + rng.normal(0, 0.05, t.size)
     z[[20, 21, 22]] = np.nan
-    rng_f, rate, std = filters.constant_velocity_filter(z, 0.1, process_noise=0.01,
-                                                        measurement_noise=0.05)
+    rng_f, rate, std = _cv_filter(jnp.asarray(z))
     np.testing.assert_allclose(rng_f, _kalman_reference(z, 0.1, 0.01, 0.05), rtol=1e-10)
     assert abs(float(rate[-1]) + 0.8) < 0.1
     assert float(jnp.sqrt(jnp.mean((rng_f[-30:] - truth[-30:]) ** 2))) < 0.05
@@ -331,6 +344,4 @@ def test_constant_velocity_filter():
                                          measurement_noise=1.0)
     with pytest.raises(ValueError, match="measurement_noise"):
         filters.constant_velocity_filter(z, process_noise=1.0, measurement_noise=0.0)
-    check_grads(jax.jit(lambda a: filters.constant_velocity_filter(a, 0.1, process_noise=0.01,
-                                                                   measurement_noise=0.05)[0]),
-                (jnp.asarray(truth[:12]),), order=1, modes=("rev",))
+    check_grads(lambda a: _cv_filter(a)[0], (jnp.asarray(truth),), order=1, modes=("rev",))

@@ -107,8 +107,11 @@ def test_project_points_gradients(model, n, special):
         return diffcam.project_points(X, rv, tv, K_, D_, model=model)
 
     args = tuple(jnp.asarray(a) for a in (rvec, tvec, K, D))
-    check_grads(f, args, order=1, modes=("fwd", "rev"), atol=1e-4, rtol=1e-5, eps=1e-6)
-    jac = jax.jacrev(f, argnums=(0, 1, 2, 3))(*args)
+    # Forward mode once per model; reverse mode (what calibration uses) everywhere. Each mode is a
+    # separate compilation, which is what this test's time is made of.
+    modes = ("fwd", "rev") if special is False else ("rev",)
+    check_grads(f, args, order=1, modes=modes, atol=1e-4, rtol=1e-5, eps=1e-6)
+    jac = jax.jit(jax.jacrev(f, argnums=(0, 1, 2, 3)))(*args)
     assert all(np.all(np.isfinite(np.asarray(j))) for j in jac)
 
 

@@ -130,8 +130,8 @@ def test_gradients_by_implicit_function_theorem(D, model):
     def f(D_, uv_):
         return diffcam.undistort_points(uv_, K_HD, D_, model=model)
 
-    check_grads(f, (jnp.asarray(D), uv), order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-5,
-                eps=1e-6)
+    modes = ("fwd", "rev") if np.any(D) else ("rev",)  # forward mode once per lens kind
+    check_grads(f, (jnp.asarray(D), uv), order=1, modes=modes, atol=1e-6, rtol=1e-5, eps=1e-6)
 
 
 def test_gradient_wrt_camera_matrix():

@@ -1,0 +1,85 @@
+"""structured_lm against optimistix on a small arrow-structured problem, robust losses, masks."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import pytest
+
+from fitting import lm
+
+
+@dataclasses.dataclass(frozen=True)
+class Circles:
+    """Points on V circles sharing a centre (shared: cx, cy, s) with per-view radius and phase."""
+
+    def __call__(self, a, b, d):
+        t = d[:, 0]
+        r = b[0] * (1 + a[2] * jnp.cos(2 * t))  # an ellipse-ish shared shape parameter
+        pred = jnp.stack([a[0] + r * jnp.cos(t + b[1]), a[1] + r * jnp.sin(t + b[1])], -1)
+        return pred - d[:, 1:]
+
+
+def _problem(seed=0, V=6, P=20):
+    rng = np.random.default_rng(seed)
+    a = np.array([1.0, -2.0, 0.1])
+    b = np.c_[rng.uniform(1, 3, V), rng.uniform(-0.3, 0.3, V)]
+    t = np.tile(np.linspace(0, 2 * np.pi, P, endpoint=False), (V, 1))
+    d = np.zeros((V, P, 3))
+    d[..., 0] = t
+    d[..., 1:] = np.asarray(jax.vmap(Circles(), (None, 0, 0))(a, b, jnp.asarray(d)))
+    d[..., 1:] += rng.normal(size=(V, P, 2)) * 0.01
+    return a, b, d
+
+
+def test_matches_optimistix_levenberg_marquardt():
+    a, b, d = _problem()
+    a0, b0 = a + np.array([0.2, -0.1, 0.05]), b * 1.1
+    w = np.ones(d.shape[:2])
+    sol = lm.structured_lm(Circles(), a0, b0, jnp.asarray(d), w, xtol=1e-14, ftol=1e-16)
+    assert int(sol.stop) in lm.CONVERGED_CODES
+
+    def resid(z, _):
+        return jax.vmap(Circles(), (None, 0, 0))(z[:3], z[3:].reshape(b.shape), jnp.asarray(d))
+
+    ref = optx.least_squares(resid, optx.LevenbergMarquardt(rtol=1e-12, atol=1e-12),
+                             jnp.concatenate([a0, b0.ravel()]), max_steps=500)
+    np.testing.assert_allclose(sol.shared, ref.value[:3], atol=1e-8)
+    np.testing.assert_allclose(sol.views.ravel(), ref.value[3:], atol=1e-8)
+    cost_ref = float(jnp.sum(resid(ref.value, None) ** 2))
+    assert float(sol.cost) <= cost_ref * (1 + 1e-9)
+
+
+def test_mask_and_padding_weights():
+    a, b, d = _problem(1)
+    w = np.ones(d.shape[:2])
+    w[2, 10:] = 0.0
+    d_bad = d.copy()
+    d_bad[2, 10:, 1:] = 1e6  # padded points must not matter
+    mask = np.array([1.0, 1.0, 0.0])
+    a0 = a + np.array([0.2, -0.1, 0.05])
+    s1 = lm.structured_lm(Circles(), a0, b, jnp.asarray(d_bad), w, mask=mask)
+    assert s1.shared[2] == a0[2]
+    assert np.all(np.isfinite(np.asarray(s1.shared)))
+    assert np.all(np.asarray(s1.residuals)[2, 10:] == 0)
+
+
+@pytest.mark.parametrize("loss", ["huber", "cauchy", "soft_l1", "arctan"])
+def test_robust_rho_is_l2_near_zero_and_derivative(loss):
+    s = jnp.linspace(0.0, 9.0, 50)
+    rho, drho = lm.robust_rho(s, loss, 1.0)
+    r0, d0 = lm.robust_rho(jnp.asarray([1e-8]), loss, 1.0)
+    assert abs(float(r0[0]) - 1e-8) < 1e-14 and abs(float(d0[0]) - 1) < 1e-6
+    num = jax.vmap(jax.grad(lambda x: lm.robust_rho(x, loss, 1.0)[0]))(s + 1e-3)
+    np.testing.assert_allclose(lm.robust_rho(s + 1e-3, loss, 1.0)[1], num, rtol=1e-6)
+    assert np.all(np.diff(np.asarray(rho)) > 0) and np.all(np.asarray(drho) <= 1 + 1e-12)
+
+
+def test_nonfinite_start_is_reported():
+    a, b, d = _problem()
+    sol = lm.structured_lm(Circles(), a * np.nan, b, jnp.asarray(d), np.ones(d.shape[:2]))
+    assert int(sol.stop) == lm.NONFINITE
+    with pytest.raises(ValueError, match="loss"):
+        lm.structured_lm(Circles(), a, b, jnp.asarray(d), np.ones(d.shape[:2]), loss="tukey")

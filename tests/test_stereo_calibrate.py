@@ -1,0 +1,67 @@
+"""stereo_calibrate on Bouguet's stereo example and synthetic rigs, against cv2.stereoCalibrate."""
+
+import cv2
+import numpy as np
+import pytest
+from calib_helpers import TIGHT, board, bouguet_corners, bouguet_reference, f32
+
+from fitting.stereo_calibrate import stereo_calibrate
+
+
+@pytest.fixture(scope="module")
+def bouguet():
+    left, right, il, ir = bouguet_corners()
+    names = lambda d: [p[-6:] for p in d.used]
+    assert names(left) == names(right)
+    obj = [board()] * len(il)
+    return obj, il, ir, stereo_calibrate(obj, il, ir, (640, 480), fix=("k3",))
+
+
+def test_bouguet_stereo_within_published(bouguet):
+    _, _, _, res = bouguet
+    g = bouguet_reference()["after_global_stereo_optimisation (7 iterations)"]
+    assert res.converged, res.reason
+    for side, K, D in (("left", res.camera_matrix_left, res.dist_coeffs_left),
+                       ("right", res.camera_matrix_right, res.dist_coeffs_right)):
+        p = g[side]
+        got = np.r_[K[0, 0], K[1, 1], K[0, 2], K[1, 2], D[:4]]
+        want = np.r_[p["fc"], p["cc"], p["kc"][:4]]
+        pm = np.r_[p["fc_pm"], p["cc_pm"], p["kc_pm"][:4]]
+        assert np.all(np.abs(got - want) <= pm), (side, got - want, pm)
+    assert np.all(np.abs(res.om - g["om"]) <= g["om_pm"])
+    assert np.all(np.abs(res.T - g["T_mm"]) <= g["T_pm"])
+    # Bouguet's +- are about 3 sigma.
+    np.testing.assert_allclose(3 * res.std_T, g["T_pm"], rtol=0.35)
+    np.testing.assert_allclose(3 * res.std_om, g["om_pm"], rtol=0.35)
+
+
+def test_bouguet_stereo_rms_not_worse_than_opencv(bouguet):
+    obj, il, ir, res = bouguet
+    out = cv2.stereoCalibrate(
+        f32(obj), f32(il), f32(ir), res.camera_matrix_left.copy(), res.dist_coeffs_left.copy(),
+        res.camera_matrix_right.copy(), res.dist_coeffs_right.copy(), (640, 480),
+        flags=cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_K3, criteria=TIGHT)
+    assert res.rms <= out[0] + 1e-9
+    np.testing.assert_allclose(res.T, out[6].ravel(), atol=1e-3)
+    np.testing.assert_allclose(res.R, out[5], atol=1e-6)
+    # E, F as OpenCV defines them, and the epipolar constraint on the detected corners.
+    np.testing.assert_allclose(res.E / np.linalg.norm(res.E), out[7] / np.linalg.norm(out[7]),
+                               atol=1e-5)
+    nF = lambda F: F / np.linalg.norm(F)
+    np.testing.assert_allclose(nF(res.F), nF(out[8]), atol=1e-6)
+
+
+def test_fix_intrinsic_keeps_cameras(bouguet):
+    obj, il, ir, res = bouguet
+    r2 = stereo_calibrate(obj, il, ir, (640, 480), fix=("k3",), fix_intrinsic=True,
+                          camera_matrix_left=res.camera_matrix_left,
+                          dist_coeffs_left=res.dist_coeffs_left,
+                          camera_matrix_right=res.camera_matrix_right,
+                          dist_coeffs_right=res.dist_coeffs_right)
+    np.testing.assert_array_equal(r2.camera_matrix_left, res.camera_matrix_left)
+    np.testing.assert_allclose(r2.T, res.T, atol=1e-4)
+    assert np.all(r2.std_intrinsics_left == 0)
+    with pytest.raises(ValueError, match="fix_intrinsic"):
+        stereo_calibrate(obj, il, ir, (640, 480), fix_intrinsic=True)
+    with pytest.raises(ValueError, match="views"):
+        stereo_calibrate(obj, il, ir[:-1], (640, 480))
