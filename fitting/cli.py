@@ -2,6 +2,7 @@
 
     diffcam calibrate IMAGES... --pattern 9x6 --square 30 [-o camera.yaml] [--json] [--plot res.png]
     diffcam calibrate-stereo --left IMAGES... --right IMAGES... --pattern 9x6 --square 30 [-o rig.yaml]
+    diffcam example NAME [ARGS...]      (the seed systems in examples/: s1_servo, joint_calibration, ...)
 
 Subcommands are registered in `COMMANDS` (name -> (add_arguments, run)); `main` dispatches through it,
 so another module adds a subcommand by adding an entry. The human summary goes to stdout, or to stderr
@@ -214,10 +215,44 @@ def _run_stereo(args) -> int:
     return 0 if res.converged else 1
 
 
+def _examples_dir():
+    import pathlib
+
+    # The examples ship in the repository beside the packages (an editable install finds them).
+    here = pathlib.Path(__file__).resolve().parents[1] / "examples"
+    return here if here.is_dir() else None
+
+
+def _add_example(p):
+    d = _examples_dir()
+    names = sorted(f.stem for f in d.glob("*.py") if not f.stem.startswith("_")) if d else []
+    p.add_argument("name", choices=names, metavar="NAME",
+                   help="one of: " + ", ".join(names) if names else "no examples/ folder found")
+    p.add_argument("args", nargs=argparse.REMAINDER, help="arguments for the example (see its --help)")
+
+
+def _run_example(args):
+    import importlib.util
+
+    d = _examples_dir()
+    if d is None:
+        raise OSError("the examples/ folder is not installed: run from a clone of the repository")
+    sys.path.insert(0, str(d))  # examples import their shared helpers (_render, _systems)
+    name = f"_diffcam_example_{args.name}"
+    spec = importlib.util.spec_from_file_location(name, d / f"{args.name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod  # eqx.Module dataclasses look their module up here
+    spec.loader.exec_module(mod)
+    rc = mod.main(args.args)
+    return rc if isinstance(rc, int) else 0  # examples may return their results instead
+
+
 COMMANDS = {
     "calibrate": ("calibrate a camera from chessboard images", _add_calibrate, _run_calibrate),
     "calibrate-stereo": ("calibrate a stereo rig from left/right chessboard images", _add_stereo,
                          _run_stereo),
+    "example": ("run a seed-system example (S1 servo, joint calibration, S2/S3/S4 pipelines, ...)",
+                _add_example, _run_example),
 }
 
 

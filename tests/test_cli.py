@@ -60,3 +60,16 @@ def test_calibrate_stereo_json(capsys):
     assert np.all(np.abs(np.array(obj["T"]) - g["T_mm"]) <= g["T_pm"])
     for key in ("camera_matrix_left", "camera_matrix_right", "dist_coeffs_left", "R", "E", "F"):
         assert key in obj
+
+
+def test_example_subcommand_runs_a_seed_system(tmp_path):
+    # `diffcam example NAME ...` runs examples/NAME.py's main with the remaining arguments.
+    import csv
+
+    from fitting.cli import main
+
+    assert main(["example", "s3_pipeline", "--out", str(tmp_path), "--scale", "0.1"]) == 0
+    with open(tmp_path / "s3_pipeline.csv") as f:
+        rows = {r["method"]: r for r in csv.DictReader(f)}
+    assert abs(float(rows["exact"]["estimate_cm"]) - 200.0) <= float(rows["exact"]["row_bound_cm"])
+    assert (tmp_path / "s3_annotated.png").exists()
