@@ -32,6 +32,30 @@ def as_float_array(x, name: str) -> jax.Array:
     return arr
 
 
+def as_float_input(x, name: str):
+    """Like `as_float_array`, but numpy input stays a numpy array.
+
+    For the front door: host-side checks on numpy input then cost no device round trip, and `jax.jit`
+    transfers it once when it is called. JAX arrays and tracers pass through unchanged.
+    """
+    if isinstance(x, (jax.Array, jax.core.Tracer)):
+        return as_float_array(x, name)
+    if x is None:
+        raise ValueError(f"{name} must be given, got None")
+    if isinstance(x, (str, bytes)):
+        raise TypeError(f"{name} must be an array-like of numbers, got {type(x).__name__}")
+    try:
+        arr = np.asarray(x)
+    except (TypeError, ValueError) as e:
+        raise TypeError(f"{name} must be an array-like of numbers, got {type(x).__name__}") from e
+    if arr.dtype == np.bool_ or not (np.issubdtype(arr.dtype, np.floating)
+                                     or np.issubdtype(arr.dtype, np.integer)):
+        raise TypeError(f"{name} must be a real floating array, got dtype {arr.dtype}")
+    if not np.issubdtype(arr.dtype, np.floating):
+        arr = arr.astype(jnp.result_type(float))
+    return arr
+
+
 def is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 

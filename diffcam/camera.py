@@ -20,19 +20,28 @@ class Camera(eqx.Module):
     def project(
         self, points: Float[Array, "*batch 3"]
     ) -> tuple[Float[Array, "*batch 2"], Bool[Array, "*batch"]]:
-        """Camera-frame points -> pixels, and a validity mask (`Z > 0` and finite).
+        """Camera-frame points -> pixels, and a validity mask (`Z > 0` and every value finite).
 
         Invalid pixels are NaN; their gradients are zero, not NaN.
         """
-        X, Y, Z = points[..., 0], points[..., 1], points[..., 2]
+        uv = self.project_xyz(points[..., 0], points[..., 1], points[..., 2])
+        return uv, jnp.isfinite(uv[..., 0])
+
+    def project_xyz(self, X, Y, Z) -> Float[Array, "*batch 2"]:
+        """`project` on separate coordinate arrays, returning only the pixels (NaN where invalid).
+
+        One output keeps the whole projection a single fused pass over memory under XLA; a second
+        output (the mask) made it about twice as slow, so the mask is read off the NaNs instead.
+        """
         valid = (Z > 0) & jnp.isfinite(X) & jnp.isfinite(Y) & jnp.isfinite(Z)
         iz = 1.0 / jnp.where(valid, Z, 1.0)
         xd, yd = self.distortion.distort_xy(jnp.where(valid, X, 0.0) * iz,
                                             jnp.where(valid, Y, 0.0) * iz)
         K = self.intrinsics
-        u = jnp.where(valid, K.fx * xd + K.skew * yd + K.cx, jnp.nan)
-        v = jnp.where(valid, K.fy * yd + K.cy, jnp.nan)
-        return jnp.stack([u, v], axis=-1), valid
+        u = K.fx * xd + K.skew * yd + K.cx
+        v = K.fy * yd + K.cy
+        valid = valid & jnp.isfinite(u) & jnp.isfinite(v)
+        return jnp.stack([jnp.where(valid, u, jnp.nan), jnp.where(valid, v, jnp.nan)], axis=-1)
 
     def unproject(
         self, uv: Float[Array, "*batch 2"], *, tol: float | None = None, max_iter: int = 50

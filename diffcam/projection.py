@@ -16,6 +16,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from . import _checks
 from ._custom_types import Array, Float
@@ -23,6 +24,7 @@ from .camera import Camera
 from .distortion import MODELS, OPENCV_COUNTS, make_distortion
 from .pinhole import Intrinsics
 from .rotation import rodrigues
+from .undistort import _fenced
 
 __all__ = ["camera_from_opencv", "init_undistort_rectify_map", "project_points", "undistort_points"]
 
@@ -48,7 +50,7 @@ def _prepare_dist(D, model: str) -> jax.Array:
         raise ValueError(f"model must be one of {MODELS}, got {model!r}")
     if D is None:
         D = np.zeros(4 if model == "fisheye" else 0)
-    D = _checks.as_float_array(D, "dist_coeffs")
+    D = _checks.as_float_input(D, "dist_coeffs")
     if D.ndim == 2 and 1 in D.shape:
         D = D.reshape(-1)
     if D.ndim != 1:
@@ -64,7 +66,7 @@ def _prepare_dist(D, model: str) -> jax.Array:
 
 
 def _prepare_vec3(v, name) -> jax.Array:
-    v = _checks.as_float_array(v, name)
+    v = _checks.as_float_input(v, name)
     if v.size != 3:
         raise ValueError(f"{name} must have 3 elements ((3,), (3, 1) or (1, 3)), got shape "
                          f"{tuple(v.shape)}")
@@ -72,14 +74,12 @@ def _prepare_vec3(v, name) -> jax.Array:
         raise ValueError(f"{name} contains non-finite values: {np.asarray(v).ravel().tolist()}")
     return v.reshape(3)
 
-
-
-def _guard_params(out, params: dict):
-    # Concrete parameters were checked on the host; traced ones are checked at run time.
-    for name, p in params.items():
-        if p is not None and not _checks.is_concrete(p):
-            out = eqx.error_if(out, ~jnp.all(jnp.isfinite(p)), f"{name} contains non-finite values")
-    return out
+def _guard(p, name: str):
+    """Concrete parameters were checked on the host; traced ones are checked at run time, before the
+    per-point work that uses them (so a NaN parameter is reported as such, not as NaN pixels)."""
+    if p is None or _checks.is_concrete(p):
+        return p
+    return eqx.error_if(p, ~jnp.all(jnp.isfinite(p)), f"{name} contains non-finite values")
 
 
 def _build_camera(K, D, model, dtype) -> Camera:
@@ -93,9 +93,9 @@ def camera_from_opencv(camera_matrix, dist_coeffs=None, *, model: str = "opencv"
     `model="opencv"` takes 0, 4, 5, 8, 12 or 14 coefficients (0 or None: no distortion);
     `model="fisheye"` takes the 4 Kannala-Brandt coefficients of `cv2.fisheye`.
     """
-    K = _checks.as_float_array(camera_matrix, "camera_matrix")
+    K = _checks.as_float_input(camera_matrix, "camera_matrix")
     _check_camera_matrix(K, "camera_matrix")
-    D = _prepare_dist(dist_coeffs, model)
+    K, D = jnp.asarray(K), jnp.asarray(_prepare_dist(dist_coeffs, model))
     return _build_camera(K, D, model, jnp.result_type(K.dtype, D.dtype))
 
 
@@ -103,15 +103,42 @@ def camera_from_opencv(camera_matrix, dist_coeffs=None, *, model: str = "opencv"
 def _project(points, rvec, tvec, K, D, model, throw):
     dtype = jnp.result_type(points.dtype, rvec.dtype, tvec.dtype, K.dtype, D.dtype)
     camera = _build_camera(K, D, model, dtype)
-    rvec, tvec, points = rvec.astype(dtype), tvec.astype(dtype), points.astype(dtype)
+    rvec, t, P = rvec.astype(dtype), tvec.astype(dtype), points.astype(dtype)
     R = rvec if rvec.ndim == 2 else rodrigues(rvec)
-    Xc = jnp.einsum("ij,...j->...i", R, points) + tvec
-    uv, valid = camera.project(Xc)
-    if throw:
-        uv = eqx.error_if(
-            uv, ~valid, "project_points: some points are behind the camera (Z <= 0) or not finite; "
-            "pass return_valid=True to get a per-point validity mask instead of this error")
-    return uv, valid
+    # Parameters are finished before the per-point pass (the barrier stops XLA from re-deriving them
+    # inside the loop, which cost ~2x), and the rotation is written out elementwise so that it fuses
+    # with the projection into one pass over memory (an einsum is a separate dot over the batch).
+    camera, R, t = lax.optimization_barrier((camera, R, t))
+    x, y, z = P[..., 0], P[..., 1], P[..., 2]
+    X = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z + t[0]
+    Y = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z + t[1]
+    Z = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + t[2]
+    if not throw:
+        return camera.project_xyz(X, Y, Z)
+    # Behind a control-flow fence, so that the error check's reduction is not fused into (and does not
+    # slow down) the per-point pass.
+    uv = _fenced(jnp.isfinite(camera.intrinsics.fx), lambda: camera.project_xyz(X, Y, Z))
+    return _raise_where_invalid(uv, _BEHIND)
+
+
+@jax.jit
+def _valid(uv):
+    # Invalid points are NaN (see Camera.project_xyz and diffcam.undistort). This is a separate
+    # executable on purpose: any reduction in the same one gets fused into the per-point pass and
+    # makes it about 1.5x slower.
+    return jnp.isfinite(uv[..., 0])
+
+
+def _raise_where_invalid(out, message: str):
+    """A run-time error (`eqx.error_if`, raised when the result is used) where `out` is NaN.
+
+    Inside the jitted computation, not a host-side check: that would cost a device sync per call.
+    """
+    return eqx.error_if(out, ~jnp.isfinite(out[..., 0]), message)
+
+
+_BEHIND = ("project_points: some points are behind the camera (Z <= 0) or not finite; pass "
+           "return_valid=True to get a per-point validity mask instead of this error")
 
 
 def project_points(
@@ -140,40 +167,40 @@ def project_points(
     **Returns:** `(..., 2)` pixels (and the `(...)` validity mask with `return_valid=True`), in the
     promoted dtype of the inputs (float64 only when x64 is enabled).
     """
-    pts = _checks.points_last_axis(_checks.as_float_array(object_points, "object_points"), 3,
+    pts = _checks.points_last_axis(_checks.as_float_input(object_points, "object_points"), 3,
                                    "object_points")
-    K = _checks.as_float_array(camera_matrix, "camera_matrix")
+    K = _checks.as_float_input(camera_matrix, "camera_matrix")
     _check_camera_matrix(K, "camera_matrix")
     D = _prepare_dist(dist_coeffs, model)
-    rv = _checks.as_float_array(rvec, "rvec")
+    rv = _checks.as_float_input(rvec, "rvec")
     if rv.shape == (3, 3):
         if _checks.is_concrete(rv) and not np.all(np.isfinite(np.asarray(rv))):
             raise ValueError("rvec (a rotation matrix) contains non-finite values")
     else:
         rv = _prepare_vec3(rv, "rvec")
     t = _prepare_vec3(tvec, "tvec")
-    uv, valid = _project(pts, rv, t, K, D, model, not return_valid)
-    uv = _guard_params(uv, {"camera_matrix": K, "dist_coeffs": D, "rvec": rv, "tvec": t})
-    return (uv, valid) if return_valid else uv
+    uv = _project(pts, _guard(rv, "rvec"), _guard(t, "tvec"), _guard(K, "camera_matrix"),
+                  _guard(D, "dist_coeffs"), model, not return_valid)
+    return (uv, _valid(uv)) if return_valid else uv
 
 
-@functools.partial(jax.jit, static_argnames=("model", "throw", "tol", "max_iter"))
-def _undistort(uv, K, D, R, P, model, throw, tol, max_iter):
+@functools.partial(jax.jit, static_argnames=("model", "tol", "max_iter", "throw"))
+def _undistort(uv, K, D, R, P, model, tol, max_iter, throw):
     dtype = jnp.result_type(uv.dtype, K.dtype, D.dtype)
     camera = _build_camera(K, D, model, dtype)
-    xy, ok = camera.undistort(uv.astype(dtype), tol=tol, max_iter=max_iter)
+    xy, _ = camera.undistort(uv.astype(dtype), tol=tol, max_iter=max_iter)
     if R is not None or P is not None:
         M = jnp.eye(3, dtype=dtype) if R is None else R.astype(dtype)
         if P is not None:
             M = P[:3, :3].astype(dtype) @ M
         h = jnp.einsum("ij,...j->...i", M, jnp.concatenate([xy, jnp.ones_like(xy[..., :1])], -1))
         xy = h[..., :2] / h[..., 2:]
-    if throw:
-        xy = eqx.error_if(
-            xy, ~ok, "undistort_points: the lens model could not be inverted at some pixels (no "
-            "converged solution inside the model's invertible region); pass return_converged=True "
-            "to get a per-point flag instead of this error")
-    return xy, ok
+    return _raise_where_invalid(xy, _NOT_INVERTED) if throw else xy
+
+
+_NOT_INVERTED = ("undistort_points: the lens model could not be inverted at some pixels (no converged "
+                 "solution inside the model's invertible region); pass return_converged=True to get a "
+                 "per-point flag instead of this error")
 
 
 def undistort_points(
@@ -198,24 +225,25 @@ def undistort_points(
     **Returns:** `(..., 2)` points; with `return_converged=True`, `(points, converged)` where points that
     did not converge (or lie past a fold of the lens model) are NaN. Without it such points raise.
     """
-    uv = _checks.points_last_axis(_checks.as_float_array(image_points, "image_points"), 2,
+    uv = _checks.points_last_axis(_checks.as_float_input(image_points, "image_points"), 2,
                                   "image_points")
-    K = _checks.as_float_array(camera_matrix, "camera_matrix")
+    K = _checks.as_float_input(camera_matrix, "camera_matrix")
     _check_camera_matrix(K, "camera_matrix")
     D = _prepare_dist(dist_coeffs, model)
     if R is not None:
-        R = _checks.as_float_array(R, "R")
+        R = _checks.as_float_input(R, "R")
         _checks.check_shape(R, (3, 3), "R")
     if P is not None:
-        P = _checks.as_float_array(P, "P")
+        P = _checks.as_float_input(P, "P")
         if P.shape not in ((3, 3), (3, 4)):
             raise ValueError(f"P must have shape (3, 3) or (3, 4), got {tuple(P.shape)}")
     for name, M in (("R", R), ("P", P)):
         if M is not None and _checks.is_concrete(M) and not np.all(np.isfinite(np.asarray(M))):
             raise ValueError(f"{name} contains non-finite values")
-    xy, ok = _undistort(uv, K, D, R, P, model, not return_converged, tol, max_iter)
-    xy = _guard_params(xy, {"camera_matrix": K, "dist_coeffs": D, "R": R, "P": P})
-    return (xy, ok) if return_converged else xy
+    xy = _undistort(uv, _guard(K, "camera_matrix"), _guard(D, "dist_coeffs"), _guard(R, "R"),
+                    _guard(P, "P"), model, tol, max_iter, not return_converged)
+    # Unconverged points are NaN (see diffcam.undistort).
+    return (xy, _valid(xy)) if return_converged else xy
 
 
 @functools.partial(jax.jit, static_argnames=("model", "size"))
@@ -259,17 +287,17 @@ def init_undistort_rectify_map(
 
     **Returns:** `(map_x, map_y)`, float32 arrays of shape `(height, width)` (OpenCV's `CV_32FC1`).
     """
-    K = _checks.as_float_array(camera_matrix, "camera_matrix")
+    K = _checks.as_float_input(camera_matrix, "camera_matrix")
     _check_camera_matrix(K, "camera_matrix")
     D = _prepare_dist(dist_coeffs, model)
-    R = jnp.eye(3, dtype=K.dtype) if R is None else _checks.as_float_array(R, "R")
+    R = np.eye(3) if R is None else _checks.as_float_input(R, "R")
     _checks.check_shape(R, (3, 3), "R")
     if _checks.is_concrete(R) and not np.all(np.isfinite(np.asarray(R))):
         raise ValueError("R contains non-finite values")
     if new_camera_matrix is None:
         newK = K
     else:
-        newK = _checks.as_float_array(new_camera_matrix, "new_camera_matrix")
+        newK = _checks.as_float_input(new_camera_matrix, "new_camera_matrix")
         if newK.shape == (3, 4):
             newK = newK[:, :3]
         _check_camera_matrix(newK, "new_camera_matrix")
@@ -279,6 +307,5 @@ def init_undistort_rectify_map(
         raise ValueError(f"image_size must be (width, height), got {image_size!r}") from e
     if len(size) != 2 or min(size) <= 0:
         raise ValueError(f"image_size must be (width, height) with positive sizes, got {image_size}")
-    maps = _rectify_map(K, D, R, newK, model, size)
-    return _guard_params(maps, {"camera_matrix": K, "dist_coeffs": D, "R": R,
-                                "new_camera_matrix": newK})
+    return _rectify_map(_guard(K, "camera_matrix"), _guard(D, "dist_coeffs"), _guard(R, "R"),
+                        _guard(newK, "new_camera_matrix"), model, size)

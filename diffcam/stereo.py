@@ -171,14 +171,13 @@ def _rectify(K1, D1, K2, D2, om, T, alpha, size, new_size, zero_disparity, idx: 
         avg = jnp.mean(uv, axis=0)
         cc.append(jnp.stack([(nx - 1) / 2 - avg[0], (ny - 1) / 2 - avg[1]]))
     cc1, cc2 = cc
-    if zero_disparity:
-        m = 0.5 * (cc1 + cc2)
-        cc1 = cc2 = m
-    else:
-        other = idx ^ 1
-        m = 0.5 * (cc1[other] + cc2[other])
-        cc1 = cc1.at[other].set(m)
-        cc2 = cc2.at[other].set(m)
+    # zero_disparity is traced (one compilation for both settings): both principal points equal,
+    # or only their coordinate across the baseline.
+    other = idx ^ 1
+    m = 0.5 * (cc1[other] + cc2[other])
+    both = 0.5 * (cc1 + cc2)
+    cc1 = jnp.where(zero_disparity, both, cc1.at[other].set(m))
+    cc2 = jnp.where(zero_disparity, both, cc2.at[other].set(m))
 
     def pmat(f, ccx, ccy, tx):
         P = jnp.zeros((3, 4), dtype)
@@ -225,7 +224,7 @@ def _rectify(K1, D1, K2, D2, om, T, alpha, size, new_size, zero_disparity, idx: 
     return R1, R2, P1, P2, Q, rois
 
 
-@functools.partial(jax.jit, static_argnames=("size", "new_size", "zero_disparity"))
+@functools.partial(jax.jit, static_argnames=("size", "new_size"))
 def _stereo_rectify(K1, D1, K2, D2, om, T, alpha, size, new_size, zero_disparity):
     t = rodrigues(-0.5 * om) @ T
     args = (K1, D1, K2, D2, om, T, alpha, size, new_size, zero_disparity)
@@ -293,7 +292,7 @@ def stereo_rectify(
     cast = lambda a: jnp.asarray(a, dtype)
     R1, R2, P1, P2, Q, rois = _stereo_rectify(
         cast(K1), cast(D1), cast(K2), cast(D2), cast(om), cast(T), cast(alpha), size, new_size,
-        bool(zero_disparity))
+        jnp.asarray(bool(zero_disparity)))
     if return_roi:
         return R1, R2, P1, P2, Q, (rois[0].astype(jnp.int32), rois[1].astype(jnp.int32))
     return R1, R2, P1, P2, Q
@@ -316,55 +315,163 @@ def _det3(a, b, c):
             + c[..., 0] * (a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]))
 
 
-def _adj4(m):
-    """Adjugate of a 4x4 matrix given as nested lists of arrays (batched elementwise)."""
-
-    def minor(r, c):  # determinant of m without row r and column c
-        rows = [i for i in range(4) if i != r]
-        cols = [j for j in range(4) if j != c]
-        (a, b, e), (f, g, h), (p, q, s) = [[m[i][j] for j in cols] for i in rows]
-        return a * (g * s - h * q) - b * (f * s - h * p) + e * (f * q - g * p)
-
-    return [[(-1) ** (i + j) * minor(j, i) for j in range(4)] for i in range(4)]
+def _float_bits(dtype):
+    """(unsigned type, mantissa bits, exponent bits) of float32 / float64."""
+    return (jnp.uint64, 52, 11) if dtype == jnp.float64 else (jnp.uint32, 23, 8)
 
 
-def _matvec(m, v):
-    return [sum(m[i][j] * v[j] for j in range(4)) for i in range(4)]
+def _pow2_recip(y):
+    """`2^-E` with `|y| = m 2^E`, `m` in [1, 2): an exact rescaling by bit operations."""
+    ut, mant, ebits = _float_bits(y.dtype)
+    bias = (1 << (ebits - 1)) - 1
+    b = lax.bitcast_convert_type(jnp.abs(y), ut) & ut(((1 << ebits) - 1) << mant)
+    return lax.bitcast_convert_type(ut((2 * bias) << mant) - b, y.dtype)
+
+
+def _recip(y):
+    """`1 / y` from cheap elementwise operations only: a bit-level estimate and Newton steps.
+
+    XLA on the CPU never duplicates a division into several consumers, so every division whose result
+    is used twice ends a fusion and writes an (N,) array to memory: the LDL^T chain below then ran as
+    28 memory-bound kernels. Multiplications and additions are fused freely. With `y = m 2^E`,
+    `m` in [1, 2), the estimate `(24 - 8 m) / 17 * 2^-E` (relative error < 1/17) and 4 (float64) or 3
+    (float32) Newton steps `r (2 - |y| r)` give the reciprocal to an ulp. Zero gives inf.
+    """
+    if y.dtype not in (jnp.float32, jnp.float64):
+        return 1 / y
+    ut, mant, ebits = _float_bits(y.dtype)
+    bias = (1 << (ebits - 1)) - 1
+    a = jnp.abs(y)
+    b = lax.bitcast_convert_type(a, ut)
+    m = lax.bitcast_convert_type((b & ut((1 << mant) - 1)) | ut(bias << mant), y.dtype)
+    r = (24.0 / 17.0 - (8.0 / 17.0) * m) * _pow2_recip(y)
+    for _ in range(4 if y.dtype == jnp.float64 else 3):
+        r = r * (2.0 - a * r)
+    return jnp.where(y < 0, -r, r)
+
+
+def _ldl4(m):
+    """LDL^T of a symmetric 4x4 matrix `m[(i, j)]`, i >= j (no pivoting: M = A^T A is PSD).
+
+    **Returns:** the strict lower part of `L`, the reciprocals of the first three pivots and the
+    last pivot (the one that vanishes with the least eigenvalue: it is never divided by).
+    """
+    i0 = _recip(m[0, 0])
+    l10, l20, l30 = m[1, 0] * i0, m[2, 0] * i0, m[3, 0] * i0
+    a11, a21, a31 = m[1, 1] - l10 * m[1, 0], m[2, 1] - l20 * m[1, 0], m[3, 1] - l30 * m[1, 0]
+    i1 = _recip(a11)
+    l21, l31 = a21 * i1, a31 * i1
+    a22 = m[2, 2] - l20 * m[2, 0] - l21 * a21
+    a32 = m[3, 2] - l30 * m[2, 0] - l31 * a21
+    i2 = _recip(a22)
+    l32 = a32 * i2
+    d3 = m[3, 3] - l30 * m[3, 0] - l31 * a31 - l32 * a32
+    return (l10, l20, l30, l21, l31, l32), (i0, i1, i2), d3
+
+
+def _ldl_back(L, z):
+    """Solve `L^T w = z`."""
+    l10, l20, l30, l21, l31, l32 = L
+    w3 = z[3]
+    w2 = z[2] - l32 * w3
+    w1 = z[1] - l21 * w2 - l31 * w3
+    w0 = z[0] - l10 * w1 - l20 * w2 - l30 * w3
+    return w0, w1, w2, w3
+
+
+def _inverse_step(fac, v):
+    """`d3 M^-1 v` from M's LDL^T: the inverse-iteration step, scaled so that the vanishing last
+    pivot multiplies instead of divides (the direction is all that matters), and by a power of two
+    (exact) that keeps the iterates near 1: they would grow by `d3 / lambda_1` per step, and
+    overflow float32 in three."""
+    L, inv, d3 = fac
+    l10, l20, l30, l21, l31, l32 = L
+    y1 = v[1] - l10 * v[0]
+    y2 = v[2] - l20 * v[0] - l21 * y1
+    y3 = v[3] - l30 * v[0] - l31 * y1 - l32 * y2
+    g = _pow2_recip(y3)
+    d = d3 * g
+    return _ldl_back(L, (v[0] * inv[0] * d, y1 * inv[1] * d, y2 * inv[2] * d, y3 * g))
+
+
+def _dlt_rows(P1, P2, x1, y1, x2, y2):
+    # The rows of cv2.triangulatePoints, unscaled: its answer is the least right-singular vector of
+    # this A, which is what we must reproduce (any row or column scaling would change it with noise).
+    rows = []
+    for P, u, v in ((P1, x1, y1), (P2, x2, y2)):
+        for c, t in ((0, u), (1, v)):
+            rows.append([t * P[2, j] - P[c, j] for j in range(4)])
+    return rows
+
+
+def _dlt_xy(P1, P2, x1, y1, x2, y2):
+    """The DLT point's X + iY (one complex output: one fused kernel, see `_fenced`).
+
+    The least eigenvector of `M = A^T A` (that of the SVD of A), elementwise over (N,) arrays: XLA
+    vectorises these far better than batched (N, 4, 4) eigensolvers. `L^T v = e_4` from M's LDL^T is
+    the inhomogeneous least-squares point (`M v = d_3 e_4`: the normal equations of the first three
+    unknowns with `v_4 = 1`); three inverse-iteration steps (each reduces the error by
+    `lambda_1 / lambda_2`, tiny unless the point is nearly at infinity) and one Rayleigh-quotient step
+    (cubic; it takes care of the points near infinity) make it the eigenvector to rounding error.
+    """
+    rows = _dlt_rows(P1, P2, x1, y1, x2, y2)
+    m = {(i, j): sum(r[i] * r[j] for r in rows) for i in range(4) for j in range(i + 1)}
+    fac = _ldl4(m)
+    zero = jnp.zeros_like(x1)
+    v = _ldl_back(fac[0], (zero, zero, zero, jnp.ones_like(x1)))
+    for _ in range(3):
+        v = _inverse_step(fac, v)
+    # Rayleigh step: the factors of b M - a I, with a / b = v^T M v / v^T v (no division needed).
+    Mv = [sum(m[max(i, j), min(i, j)] * v[j] for j in range(4)) for i in range(4)]
+    a = sum(v[i] * Mv[i] for i in range(4))
+    b = sum(vi * vi for vi in v)
+    v = _inverse_step(_ldl4({k: b * e - (a if k[0] == k[1] else 0.0) for k, e in m.items()}), v)
+    r = _recip(v[3])
+    return lax.complex(v[0] * r, v[1] * r)
+
+
+def _dlt_z(P1, P2, x1, y1, x2, y2, xy):
+    """Z of the DLT point from its X and Y, in closed form.
+
+    A second kernel that repeats `_dlt_xy` would double the cost; this one is a fifth of it. With X, Y
+    fixed, Z minimises the Rayleigh quotient `f(Z) = |A v|^2 / |v|^2`, `v = (X, Y, Z, 1)`:
+    `f = (m Z^2 + 2 s Z + c) / (Z^2 + e)`, whose stationary points solve `-s Z^2 + p Z + s e = 0`,
+    `p = m e - c`; the minimum is the root of sign opposite to `s`, taken in the form without
+    cancellation. `c` and `s` come from the partial residuals `q_k = a_k0 X + a_k1 Y + a_k3`, not
+    from `M` (sums of squares: no cancellation). Z is well conditioned given X, Y whenever the rig has
+    a baseline (the second camera sees Z move), so it inherits their accuracy.
+    """
+    X, Y = jnp.real(xy), jnp.imag(xy)
+    rows = _dlt_rows(P1, P2, x1, y1, x2, y2)
+    q = [r[0] * X + r[1] * Y + r[3] for r in rows]
+    m = sum(r[2] * r[2] for r in rows)
+    s = sum(r[2] * qk for r, qk in zip(rows, q))
+    c = sum(qk * qk for qk in q)
+    e = X * X + Y * Y + 1.0
+    p = m * e - c
+    w = jnp.abs(p) + jnp.sqrt(p * p + 4.0 * s * s * e)
+    return jnp.where(p <= 0, -w / (2.0 * s), -2.0 * s * e / w)
+
+
+def _fenced(pred, fn, *operands):
+    """`fn(*operands)` where `pred` holds (NaN elsewhere), behind a control-flow boundary.
+
+    As in `undistort`: XLA on the CPU fuses an elementwise chain into every consumer of its result
+    (here the final stack), computing it again for each; a `cond` branch boundary stops that. `pred`
+    must not be a constant, which XLA would fold away with the boundary.
+    """
+    shapes = jax.eval_shape(fn, *operands)
+    nan = lambda *_: jnp.full(shapes.shape, jnp.nan, shapes.dtype)
+    return lax.cond(pred, fn, nan, *operands)
 
 
 def _dlt_fast(P1, P2, x1, x2):
-    # The rows of cv2.triangulatePoints, unscaled: its answer is the least right-singular vector of
-    # this A, which is what we must reproduce (any row or column scaling would change it with noise).
-    # Everything below works on lists of (N,) arrays (structure of arrays): XLA vectorises that far
-    # better than (N, 4, 4) tensors with tiny trailing axes.
-    rows = []
-    for P, x in ((P1, x1), (P2, x2)):
-        for c in range(2):
-            rows.append([x[..., c] * P[2, j] - P[c, j] for j in range(4)])
-    M = [[sum(r[i] * r[j] for r in rows) for j in range(4)] for i in range(4)]
-    # Least eigenvector of M = A^T A, by Rayleigh-quotient iteration with
-    # (M - sigma I)^{-1} = D (D M D - sigma D^2)^{-1} D ~ D adj(D M D - sigma D^2) D. D is the Jacobi
-    # equilibration (D M D has a unit diagonal) that keeps the cofactors accurate with pixel-sized
-    # entries. The start M^{-1} e_k, k the largest diagonal of the inverse, is already dominated by
-    # the least eigenvector (adj M = sum_i prod_{j != i} lambda_j u_i u_i^T); the iterations then
-    # converge cubically. All of it is elementwise over points: ~10x faster than a batched SVD.
-    tiny = jnp.finfo(x1.dtype).tiny
-    dsc = [1.0 / jnp.sqrt(jnp.maximum(M[i][i], tiny)) for i in range(4)]
-    Ms = [[M[i][j] * dsc[i] * dsc[j] for j in range(4)] for i in range(4)]
-    adj = _adj4(Ms)
-    diag = jnp.stack([jnp.abs(adj[i][i]) * dsc[i] * dsc[i] for i in range(4)], -1)
-    onehot = jax.nn.one_hot(jnp.argmax(diag, axis=-1), 4, dtype=x1.dtype)
-    v = [dsc[i] * sum(adj[i][j] * onehot[..., j] for j in range(4)) for i in range(4)]
-    for _ in range(3):
-        n = jnp.sqrt(sum(vi * vi for vi in v))
-        v = [vi / n for vi in v]
-        Mv = _matvec(M, v)
-        sigma = sum(v[i] * Mv[i] for i in range(4))
-        sh = [[Ms[i][j] - (sigma * dsc[i] * dsc[i] if i == j else 0.0) for j in range(4)]
-              for i in range(4)]
-        w = _matvec(_adj4(sh), [dsc[i] * v[i] for i in range(4)])
-        v = [dsc[i] * w[i] for i in range(4)]
-    return jnp.stack([v[0] / v[3], v[1] / v[3], v[2] / v[3]], axis=-1)
+    shape = x1.shape[:-1]
+    u = [a.reshape(-1) for a in (x1[..., 0], x1[..., 1], x2[..., 0], x2[..., 1])]
+    ok = jnp.all(jnp.isfinite(P1)) & jnp.all(jnp.isfinite(P2))  # always true: checked by the caller
+    xy = _fenced(ok, lambda *o: _dlt_xy(P1, P2, *o), *u)
+    z = _fenced(ok, lambda *o: _dlt_z(P1, P2, *o), *u, xy)
+    return jnp.stack([jnp.real(xy), jnp.imag(xy), z], axis=-1).reshape(shape + (3,))
 
 
 def _dlt_eigh(P1, P2, x1, x2):

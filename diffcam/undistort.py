@@ -118,33 +118,32 @@ def _damped_newton(dist, K, xd, yd, z, tol2, r_fold2, max_iter):
     return _accept(dist, K, xd, yd, x, y, tol2, r_fold2)
 
 
-def fold_radius(dist: AbstractDistortion, grid: int = 2048, bisections: int = 50):
+def fold_radius(dist: AbstractDistortion, grid: int = 1024, levels: int = 2):
     """First undistorted radius where the radial profile stops increasing (inf if it never does).
 
     The search covers every ray in front of the camera: a grid uniform in the field angle
-    `theta = atan(r)` up to 89.9 degrees brackets the first fold, then bisection on the sign of the
-    profile's slope locates it. It depends on the lens only, not on the points.
+    `theta = atan(r)` up to 89.9 degrees brackets the first fold, and each further level re-grids the
+    bracketing cell (`grid` points again), so the fold is located to `89.9 deg / grid**levels` (about
+    1e-4 deg by default; the bracket's inner end is kept, so the test errs on the safe side) in a few
+    vectorised passes. It depends on the lens only, not on the points.
     """
-    def ok(r):
+    def ok(theta):
+        r = jnp.tan(theta)
         slope = jax.jvp(dist.radial_profile, (r,), (jnp.ones_like(r),))[1]
         return (slope > 0) & jnp.isfinite(dist.radial_profile(r))
 
-    dtype = jax.tree_util.tree_leaves(dist)[0].dtype if jax.tree_util.tree_leaves(dist) else float
-    r = jnp.tan(jnp.linspace(0.0, jnp.deg2rad(89.9), grid + 1, dtype=dtype)[1:])
-    good = ok(r)
-    first_bad = jnp.argmin(good)  # the first False; 0 when all are True (handled by any_bad)
-    any_bad = ~jnp.all(good)
-    hi = r[first_bad]
-    lo = jnp.where(first_bad > 0, r[jnp.maximum(first_bad - 1, 0)], 0.0)
-
-    def bisect(_, lohi):
-        lo, hi = lohi
-        mid = 0.5 * (lo + hi)
-        g = ok(mid)
-        return jnp.where(g, mid, lo), jnp.where(g, hi, mid)
-
-    lo, _ = lax.fori_loop(0, bisections, bisect, (lo, hi))
-    return jnp.where(any_bad, lo, jnp.inf)
+    leaves = jax.tree_util.tree_leaves(dist)
+    dtype = leaves[0].dtype if leaves else jnp.result_type(float)
+    lo = jnp.zeros((), dtype)
+    hi = jnp.asarray(jnp.deg2rad(89.9), dtype)
+    any_bad = ~jnp.all(ok(jnp.linspace(lo, hi, grid + 1, dtype=dtype)[1:]))
+    for _ in range(levels):
+        t = jnp.linspace(lo, hi, grid + 1, dtype=dtype)[1:]
+        good = ok(t)
+        first_bad = jnp.where(jnp.all(good), grid - 1, jnp.argmin(good))
+        hi = t[first_bad]
+        lo = jnp.where(first_bad > 0, t[jnp.maximum(first_bad - 1, 0)], lo)
+    return jnp.where(any_bad, jnp.tan(lo), jnp.inf)
 
 
 @eqx.filter_custom_jvp
@@ -190,7 +189,9 @@ def undistort_normalized(
         tol = default_tol(xd.dtype)
     tol2 = tol * tol
     sg = lax.stop_gradient
-    d0, K0, xd0 = sg(dist), sg(K), sg(xd)
+    # The barrier finishes the parameters before the per-point passes (see `_project`).
+    d0, K0 = lax.optimization_barrier((sg(dist), sg(K)))
+    xd0 = sg(xd)
     xdx, xdy = xd0[..., 0], xd0[..., 1]
     r_fold = fold_radius(d0)
     r_fold2 = r_fold * r_fold
