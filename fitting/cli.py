@@ -12,6 +12,7 @@ with `--json`, whose single JSON object is then the only thing on stdout.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -231,19 +232,26 @@ def _add_example(p):
     p.add_argument("args", nargs=argparse.REMAINDER, help="arguments for the example (see its --help)")
 
 
-def _run_example(args):
+@functools.cache
+def load_example(name: str):
+    """Import `examples/NAME.py` as a module (once); the CLI and the tests run examples through it."""
     import importlib.util
 
     d = _examples_dir()
     if d is None:
         raise OSError("the examples/ folder is not installed: run from a clone of the repository")
-    sys.path.insert(0, str(d))  # examples import their shared helpers (_render, _systems)
-    name = f"_diffcam_example_{args.name}"
-    spec = importlib.util.spec_from_file_location(name, d / f"{args.name}.py")
+    if str(d) not in sys.path:
+        sys.path.insert(0, str(d))  # examples import their shared helpers (_render, _systems)
+    mod_name = f"_example_{name}"
+    spec = importlib.util.spec_from_file_location(mod_name, d / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod  # eqx.Module dataclasses look their module up here
+    sys.modules[mod_name] = mod  # eqx.Module dataclasses look their module up here
     spec.loader.exec_module(mod)
-    rc = mod.main(args.args)
+    return mod
+
+
+def _run_example(args):
+    rc = load_example(args.name).main(args.args)
     return rc if isinstance(rc, int) else 0  # examples may return their results instead
 
 

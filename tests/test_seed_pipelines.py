@@ -6,11 +6,7 @@ look their module up there) and its `main(argv)` called, so its jitted functions
 """
 
 import csv
-import functools
-import importlib.util
 import math
-import pathlib
-import sys
 
 import cv2
 import jax
@@ -19,17 +15,9 @@ import pytest
 
 from diffcam import mono
 from diffcam.kinematics import scara_forward
+from fitting.cli import load_example
 
-EXAMPLES = pathlib.Path(__file__).resolve().parents[1] / "examples"
-
-
-@functools.cache
-def _load(name):
-    spec = importlib.util.spec_from_file_location(f"_example_{name}", EXAMPLES / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[f"_example_{name}"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+_load = load_example  # examples/NAME.py, imported once per session
 
 
 def _rows(path):

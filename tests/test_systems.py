@@ -1,31 +1,19 @@
-"""Run the system examples (S1 servo, S2 picking, S3 / S4 pipelines) in-process on small settings and
-check the numbers they write.
+"""Run the S1 servo example in-process on small settings and check the numbers it writes (S2
+picking and the S3 / S4 pipelines are in test_seed_pipelines.py).
 
 Each example is loaded once through its `main(argv)` (no subprocess), so its module-level jitted
 functions are compiled once for the whole file.
 """
 
 import csv
-import functools
-import importlib.util
 import json
-import pathlib
-import sys
 
 import numpy as np
 import pytest
 
-EXAMPLES = pathlib.Path(__file__).resolve().parents[1] / "examples"
+from fitting.cli import load_example
 
-
-@functools.cache
-def _load(name):
-    spec = importlib.util.spec_from_file_location(f"_example_{name}", EXAMPLES / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    # Registered before running: dataclasses (eqx.Module) look their module up in sys.modules.
-    sys.modules[f"_example_{name}"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+_load = load_example  # examples/NAME.py, imported once per session
 
 
 def _rows(path):
