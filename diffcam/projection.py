@@ -20,11 +20,11 @@ from jax import lax
 
 from . import _checks
 from ._custom_types import Array, Float
+from ._fusion import fenced
 from .camera import Camera
 from .distortion import MODELS, OPENCV_COUNTS, make_distortion
 from .pinhole import Intrinsics
 from .rotation import rodrigues
-from .undistort import _fenced
 
 __all__ = ["camera_from_opencv", "init_undistort_rectify_map", "project_points", "undistort_points"]
 
@@ -117,7 +117,7 @@ def _project(points, rvec, tvec, K, D, model, throw):
         return camera.project_xyz(X, Y, Z)
     # Behind a control-flow fence, so that the error check's reduction is not fused into (and does not
     # slow down) the per-point pass.
-    uv = _fenced(jnp.isfinite(camera.intrinsics.fx), lambda: camera.project_xyz(X, Y, Z))
+    uv = fenced(jnp.isfinite(camera.intrinsics.fx), lambda: camera.project_xyz(X, Y, Z))
     return _raise_where_invalid(uv, _BEHIND)
 
 

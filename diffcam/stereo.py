@@ -26,6 +26,7 @@ from jax import lax
 
 from . import _checks
 from ._custom_types import Array, Float
+from ._fusion import fenced
 from .rotation import rodrigues, rvec_from_matrix
 
 __all__ = [
@@ -405,7 +406,7 @@ def _dlt_rows(P1, P2, x1, y1, x2, y2):
 
 
 def _dlt_xy(P1, P2, x1, y1, x2, y2):
-    """The DLT point's X + iY (one complex output: one fused kernel, see `_fenced`).
+    """The DLT point's X + iY (one complex output: one fused kernel, see `diffcam._fusion`).
 
     The least eigenvector of `M = A^T A` (that of the SVD of A), elementwise over (N,) arrays: XLA
     vectorises these far better than batched (N, 4, 4) eigensolvers. `L^T v = e_4` from M's LDL^T is
@@ -453,24 +454,12 @@ def _dlt_z(P1, P2, x1, y1, x2, y2, xy):
     return jnp.where(p <= 0, -w / (2.0 * s), -2.0 * s * e / w)
 
 
-def _fenced(pred, fn, *operands):
-    """`fn(*operands)` where `pred` holds (NaN elsewhere), behind a control-flow boundary.
-
-    As in `undistort`: XLA on the CPU fuses an elementwise chain into every consumer of its result
-    (here the final stack), computing it again for each; a `cond` branch boundary stops that. `pred`
-    must not be a constant, which XLA would fold away with the boundary.
-    """
-    shapes = jax.eval_shape(fn, *operands)
-    nan = lambda *_: jnp.full(shapes.shape, jnp.nan, shapes.dtype)
-    return lax.cond(pred, fn, nan, *operands)
-
-
 def _dlt_fast(P1, P2, x1, x2):
     shape = x1.shape[:-1]
     u = [a.reshape(-1) for a in (x1[..., 0], x1[..., 1], x2[..., 0], x2[..., 1])]
     ok = jnp.all(jnp.isfinite(P1)) & jnp.all(jnp.isfinite(P2))  # always true: checked by the caller
-    xy = _fenced(ok, lambda *o: _dlt_xy(P1, P2, *o), *u)
-    z = _fenced(ok, lambda *o: _dlt_z(P1, P2, *o), *u, xy)
+    xy = fenced(ok, lambda *o: _dlt_xy(P1, P2, *o), *u)
+    z = fenced(ok, lambda *o: _dlt_z(P1, P2, *o), *u, xy)
     return jnp.stack([jnp.real(xy), jnp.imag(xy), z], axis=-1).reshape(shape + (3,))
 
 

@@ -29,6 +29,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from ._custom_types import Array, Bool, Float
+from ._fusion import fenced
 from .distortion import AbstractDistortion
 from .pinhole import Intrinsics
 
@@ -56,18 +57,6 @@ def _px_err2(K: Intrinsics, rx, ry):
     ex = K.fx * rx + K.skew * ry
     ey = K.fy * ry
     return ex * ex + ey * ey
-
-
-def _fenced(pred, fn, *operands):
-    """`fn(*operands)` where `pred` holds (NaN elsewhere), behind a control-flow boundary.
-
-    XLA on the CPU fuses an unrolled Newton chain into every consumer of its result (a concatenate, a
-    reduction), computing it again for each, which made undistortion 3-5x slower; an
-    `optimization_barrier` does not stop that, a `cond` branch boundary does.
-    """
-    shapes = jax.eval_shape(fn, *operands)
-    nan = lambda *_: jax.tree.map(lambda t: jnp.full(t.shape, jnp.nan, t.dtype), shapes)
-    return lax.cond(pred, fn, nan, *operands)
 
 
 def _accept(dist, K, xd, yd, x, y, tol2, r_fold2):
@@ -196,7 +185,7 @@ def undistort_normalized(
     r_fold = fold_radius(d0)
     r_fold2 = r_fold * r_fold
     sane = jnp.isfinite(K0.fx) & jnp.isfinite(K0.fy)  # a runtime predicate XLA cannot fold away
-    z = _fenced(sane, lambda: _fast_newton(d0, K0, xdx, xdy, fast_steps, tol2, r_fold2))
+    z = fenced(sane, lambda: _fast_newton(d0, K0, xdx, xdy, fast_steps, tol2, r_fold2))
     # lax.cond, not just the while_loop's own test: a while_loop copies its whole state even when it
     # runs zero times, which would double the cost of the common all-converged case.
     z = lax.cond(jnp.any(jnp.isnan(jnp.real(z))),
