@@ -83,7 +83,3 @@ def points_last_axis(x: jax.Array, size: int, name: str) -> jax.Array:
         raise ValueError(f"{name} must have shape (..., {size}) (or OpenCV's (N, 1, {size})), "
                          f"got {tuple(x.shape)}")
     return x
-
-
-def common_float_dtype(*arrays) -> jnp.dtype:
-    return jnp.result_type(*[a.dtype for a in arrays])
