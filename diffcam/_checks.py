@@ -13,15 +13,14 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def as_float_array(x, name: str) -> jax.Array:
-    """Convert `x` to a floating JAX array (integers become the default float dtype)."""
+def _as_float(x, name: str, asarray):
     if x is None:
         raise ValueError(f"{name} must be given, got None")
     if isinstance(x, (str, bytes)):
         raise TypeError(f"{name} must be an array-like of numbers, got {type(x).__name__}")
     try:
-        arr = jnp.asarray(x)
-    except TypeError as e:
+        arr = asarray(x)
+    except (TypeError, ValueError) as e:
         raise TypeError(f"{name} must be an array-like of numbers, got {type(x).__name__}") from e
     if arr.dtype == jnp.bool_ or not (
         jnp.issubdtype(arr.dtype, jnp.floating) or jnp.issubdtype(arr.dtype, jnp.integer)
@@ -32,6 +31,11 @@ def as_float_array(x, name: str) -> jax.Array:
     return arr
 
 
+def as_float_array(x, name: str) -> jax.Array:
+    """Convert `x` to a floating JAX array (integers become the default float dtype)."""
+    return _as_float(x, name, jnp.asarray)
+
+
 def as_float_input(x, name: str):
     """Like `as_float_array`, but numpy input stays a numpy array.
 
@@ -40,20 +44,7 @@ def as_float_input(x, name: str):
     """
     if isinstance(x, (jax.Array, jax.core.Tracer)):
         return as_float_array(x, name)
-    if x is None:
-        raise ValueError(f"{name} must be given, got None")
-    if isinstance(x, (str, bytes)):
-        raise TypeError(f"{name} must be an array-like of numbers, got {type(x).__name__}")
-    try:
-        arr = np.asarray(x)
-    except (TypeError, ValueError) as e:
-        raise TypeError(f"{name} must be an array-like of numbers, got {type(x).__name__}") from e
-    if arr.dtype == np.bool_ or not (np.issubdtype(arr.dtype, np.floating)
-                                     or np.issubdtype(arr.dtype, np.integer)):
-        raise TypeError(f"{name} must be a real floating array, got dtype {arr.dtype}")
-    if not np.issubdtype(arr.dtype, np.floating):
-        arr = arr.astype(jnp.result_type(float))
-    return arr
+    return _as_float(x, name, np.asarray)
 
 
 def is_concrete(x) -> bool:
