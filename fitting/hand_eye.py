@@ -14,12 +14,12 @@ motion) and `B = T_cam_target_j T_cam_target_i^-1` (camera motion).
 1. Closed form (Park & Martin 1994): the rotation axes satisfy `log R_A = R_X log R_B`, solved for
    `R_X` over all pairs by orthogonal Procrustes (SVD, so `det = +1` always), then the translation from
    the stacked `(R_A - I) t_X = R_X t_B - t_A` by linear least squares.
-2. Refinement: joint Levenberg-Marquardt (optimistix) over `X` and `Y` (12 unknowns, on SE(3) through
-   jaxlie's exp) of the per-station residuals between the observed `T_cam_target_i` and its prediction
-   `X^-1 T_base_gripper_i^-1 Y`: rotation `log(R_pred^T R_obs)` and translation `t_pred - t_obs`, each
-   scaled by its RMS at the closed form (rerun once with the RMS at the first solution), which makes
-   radians and metres commensurate. Each measurement enters once, unlike the O(N^2) correlated pairs
-   of the closed forms.
+2. Refinement: joint Levenberg-Marquardt (`fitting.lm.dense_lm`) over `X` and `Y` (12 unknowns, on
+   SE(3) through jaxlie's exp) of the per-station residuals between the observed `T_cam_target_i` and
+   its prediction `X^-1 T_base_gripper_i^-1 Y`: rotation `log(R_pred^T R_obs)` and translation `t_pred
+   - t_obs`, each scaled by its RMS at the closed form (rerun once with the RMS at the first solution),
+   which makes radians and metres commensurate. Each measurement enters once, unlike the O(N^2)
+   correlated pairs of the closed forms.
 
 References: F. Park, B. Martin, "Robot sensor calibration: solving AX = XB on the Euclidean group",
 IEEE T-RA 1994; R. Tsai, R. Lenz, IEEE T-RA 1989; OpenCV `calibrateHandEye` (the oracle in tests).
@@ -28,13 +28,15 @@ IEEE T-RA 1994; R. Tsai, R. Lenz, IEEE T-RA 1989; OpenCV `calibrateHandEye` (the
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import jaxlie
 import numpy as np
-import optimistix as optx
 from jaxtyping import Array, Bool, Float
 
 from diffcam import _checks
+
+from .lm import dense_lm
 
 
 class HandEyeResult(eqx.Module):
@@ -46,7 +48,7 @@ class HandEyeResult(eqx.Module):
     - `T_gripper_cam`: the same as a `(4, 4)` pose (`X`, the `T_ee_cam` of `diffcam.frames`).
     - `T_base_target`: `(4, 4)` pose of the calibration target in the robot base (`Y`).
     - `rms_rotation` (rad), `rms_translation`: per-station residual RMS at the solution.
-    - `converged`: the refinement's optimistix status was successful (True for `refine=False`).
+    - `converged`: the refinement stopped on a small step or decrease (True for `refine=False`).
     """
 
     R_cam2gripper: Float[Array, "3 3"]
@@ -122,23 +124,38 @@ def _station_residuals(X, Y, T_bg, T_ct):
     return rot, pred.translation() - T_ct.translation()
 
 
-def _refine_fn(delta, args):
-    X0, Y0, T_bg, T_ct, w_r, w_t = args
+def _refine_residuals(delta, X0, Y0, T_bg, T_ct, w_r, w_t):
     X = X0 @ jaxlie.SE3.exp(delta[:6])
     Y = Y0 @ jaxlie.SE3.exp(delta[6:])
     rot, tr = _station_residuals(X, Y, T_bg, T_ct)
     return jnp.concatenate([(rot / w_r).ravel(), (tr / w_t).ravel()])
 
 
-@eqx.filter_jit
-def _refine(X0, Y0, T_bg, T_ct, w_r, w_t, rtol, atol, max_steps):
-    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
-    y0 = jnp.zeros(12, dtype=X0.parameters().dtype)
-    sol = optx.least_squares(_refine_fn, solver, y0, args=(X0, Y0, T_bg, T_ct, w_r, w_t),
-                             max_steps=max_steps, throw=False)
-    X = X0 @ jaxlie.SE3.exp(sol.value[:6])
-    Y = Y0 @ jaxlie.SE3.exp(sol.value[6:])
-    return X, Y, sol.result == optx.RESULTS.successful
+@jax.jit
+def _refine_linearize(delta, X0, Y0, T_bg, T_ct, w_r, w_t):
+    args = (X0, Y0, T_bg, T_ct, w_r, w_t)
+    return _refine_residuals(delta, *args), jax.jacfwd(_refine_residuals)(delta, *args)
+
+
+def _refine(X0, Y0, T_bg, T_ct, w_r, w_t, xtol, max_steps):
+    """Joint LM over the tangent updates of X and Y (12 unknowns), from X0, Y0."""
+    dtype = X0.parameters().dtype
+    sol = dense_lm(lambda d: _refine_linearize(jnp.asarray(d, dtype), X0, Y0, T_bg, T_ct, w_r, w_t),
+                   np.zeros(12), max_iter=max_steps, xtol=xtol, ftol=0.0)
+    d = jnp.asarray(sol.x, dtype)
+    return X0 @ jaxlie.SE3.exp(d[:6]), Y0 @ jaxlie.SE3.exp(d[6:]), sol.converged
+
+
+@jax.jit
+def _closed_form(T_bg, T_ct):
+    X = hand_eye_park(T_bg, T_ct)
+    return X, _mean_pose(T_bg @ X @ T_ct)
+
+
+@jax.jit
+def _weights(X, Y, T_bg, T_ct):
+    rot, tr = _station_residuals(X, Y, T_bg, T_ct)
+    return _rms(rot, tr)
 
 
 def _rms(rot, tr):
@@ -177,26 +194,23 @@ def calibrate_hand_eye(
         raise ValueError(f"got {n} gripper poses but {T_ct.parameters().shape[0]} target poses")
     if n < 3:
         raise ValueError(f"hand-eye calibration needs at least 3 stations (2 motions), got {n}")
-    X = hand_eye_park(T_bg, T_ct)
-    Y = _mean_pose(T_bg @ X @ T_ct)
-    converged = jnp.asarray(True)
+    X, Y = _closed_form(T_bg, T_ct)
+    converged = True
     if refine:
         dtype = T_bg.parameters().dtype
         eps = jnp.finfo(dtype).eps
-        rtol = atol = float(np.sqrt(eps)) * (1e-3 if dtype == jnp.float64 else 1.0)
+        xtol = float(np.sqrt(eps)) * (1e-3 if dtype == jnp.float64 else 1.0)
         for _ in range(2):
-            rot, tr = _station_residuals(X, Y, T_bg, T_ct)
-            w_r, w_t = _rms(rot, tr)
+            w_r, w_t = _weights(X, Y, T_bg, T_ct)
             # Noise-free data: any positive weights give the same solution.
             w_r = jnp.maximum(w_r, 1e3 * eps)
             w_t = jnp.maximum(w_t, 1e3 * eps * (1.0 + jnp.max(jnp.abs(T_ct.translation()))))
-            X, Y, converged = _refine(X, Y, T_bg, T_ct, w_r, w_t, rtol, atol, int(max_steps))
-    rot, tr = _station_residuals(X, Y, T_bg, T_ct)
-    rms_r, rms_t = _rms(rot, tr)
+            X, Y, converged = _refine(X, Y, T_bg, T_ct, w_r, w_t, xtol, int(max_steps))
+    rms_r, rms_t = _weights(X, Y, T_bg, T_ct)
     Xm = X.as_matrix()
     return HandEyeResult(R_cam2gripper=Xm[:3, :3], t_cam2gripper=Xm[:3, 3], T_gripper_cam=Xm,
                          T_base_target=Y.as_matrix(), rms_rotation=rms_r, rms_translation=rms_t,
-                         converged=converged)
+                         converged=jnp.asarray(converged))
 
 
 __all__ = ["HandEyeResult", "calibrate_hand_eye", "hand_eye_park"]

@@ -13,8 +13,9 @@ model, `p1 = p2 = k3 = 0`), the hand-eye transform `T_ee_cam` as `(rvec, t)`, th
 (actuated length vs commanded) and a bending gain `g_a`. `beta` is taken as commanded (the bending
 plane is set by the actuator geometry, a gain on it is not observable from a single board).
 
-Solver: Levenberg-Marquardt (Marquardt's diagonal scaling) on the stacked pixel residuals with the
-Jacobian by `jax.jacfwd` (21 forward tangents, the cheap direction here), jitted once per data shape.
+Solver: Levenberg-Marquardt (`fitting.lm.dense_lm`, Marquardt's diagonal scaling) on the stacked pixel
+residuals with the Jacobian by `jax.jacfwd` (21 forward tangents, the cheap direction here), jitted once
+per data shape.
 Covariance: `sigma^2 (J^T J)^-1` at the solution with `sigma^2 = |r|^2 / (m - n)`.
 
 `sequential_calibration` is the usual three-stage pipeline the joint fit is compared with: camera
@@ -35,6 +36,8 @@ import numpy as np
 from diffcam.kinematics.constant_curvature import cc_rotation_position
 from diffcam.projection import project_points
 from diffcam.rotation import inverse, pose_matrix, rvec_from_matrix
+
+from .lm import dense_lm
 
 PARAM_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2",
                "he_rx", "he_ry", "he_rz", "he_tx", "he_ty", "he_tz",
@@ -196,35 +199,10 @@ def joint_calibration(q_cmd, board_points, image_points, initial, *, max_iter: i
     if theta.shape != (N_PARAMS,) or not np.all(np.isfinite(theta)):
         raise ValueError(f"initial must be a finite ({N_PARAMS},) vector, got shape {theta.shape}")
     qj, Xj, uvj = jnp.asarray(q), jnp.asarray(X), jnp.asarray(uv)
-    r, J = (np.asarray(a) for a in _residual_jacobian(jnp.asarray(theta), qj, Xj, uvj))
-    cost, mu, reason, it = r @ r, 1e-3, "max_iter", 0
-    for it in range(1, max_iter + 1):  # noqa: B007 (`it` is reported)
-        A, g = J.T @ J, J.T @ r
-        d = np.diag(A)
-        try:
-            step = -np.linalg.solve(A + mu * np.diag(np.maximum(d, 1e-300)), g)
-        except np.linalg.LinAlgError:
-            mu *= 10.0
-            continue
-        if not np.all(np.isfinite(step)):
-            mu *= 10.0
-            continue
-        r_new, J_new = (np.asarray(a) for a in _residual_jacobian(jnp.asarray(theta + step), qj,
-                                                                   Xj, uvj))
-        cost_new = r_new @ r_new
-        if np.isfinite(cost_new) and cost_new < cost:
-            small = np.linalg.norm(step) <= xtol * (np.linalg.norm(theta) + xtol)
-            flat = cost - cost_new <= ftol * cost
-            theta, r, J, cost = theta + step, r_new, J_new, cost_new
-            mu = max(mu / 3.0, 1e-12)
-            if small or flat:
-                reason = "small step" if small else "small decrease"
-                break
-        else:
-            mu *= 4.0
-            if mu > 1e12:
-                reason = "damping at its ceiling (local minimum)"
-                break
+    sol = dense_lm(lambda t: _residual_jacobian(jnp.asarray(t), qj, Xj, uvj), theta,
+                   max_iter=max_iter, xtol=xtol, ftol=ftol)
+    theta, r, J, cost, reason, it = sol.x, sol.r, sol.J, sol.cost, sol.reason, sol.iterations
+    converged = sol.converged
     m = r.size
     s2 = cost / (m - N_PARAMS)
     A = J.T @ J
@@ -232,7 +210,6 @@ def joint_calibration(q_cmd, board_points, image_points, initial, *, max_iter: i
     dsc = np.where(dsc > 0, dsc, 1.0)
     An = A / dsc[:, None] / dsc[None, :]
     ev = np.linalg.eigvalsh(An)
-    converged = reason in ("small step", "small decrease")
     if ev[0] <= 1e-14 * ev[-1]:
         cov = np.full((N_PARAMS, N_PARAMS), np.inf)
         converged, reason = False, "rank-deficient Jacobian: the configurations do not determine " \
@@ -290,9 +267,12 @@ def sequential_calibration(q_cmd, board_points, image_points, image_size):
     return params, {"camera": cam, "hand_eye": he}
 
 
+_predict_pixels = jax.jit(predict_pixels)
+
+
 def simulate_views(params, q_cmd, board_points, noise_px, rng):
     """Noisy pixels `(M, N, 2)` of the board under `params` (for tests and examples)."""
-    uv = np.asarray(predict_pixels(jnp.asarray(params), jnp.asarray(q_cmd),
+    uv = np.asarray(_predict_pixels(jnp.asarray(params), jnp.asarray(q_cmd),
                                    jnp.asarray(board_points)))
     return uv + rng.normal(0.0, noise_px, uv.shape)
 

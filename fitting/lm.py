@@ -330,3 +330,69 @@ def structured_lm(
 
 def stop_message(stop) -> str:
     return STOP_MESSAGES[int(stop)]
+
+
+class DenseLMResult(eqx.Module):
+    """Result of `dense_lm` (numpy): the solution `x`, its residuals `r` and Jacobian `J`, the cost
+    `r @ r`, the iterations used, whether it stopped on a small step or decrease (`converged`) and
+    the stop reason in words."""
+
+    x: np.ndarray
+    r: np.ndarray
+    J: np.ndarray
+    cost: float
+    iterations: int
+    converged: bool
+    reason: str
+
+
+def dense_lm(residual_jacobian: Callable[[np.ndarray], tuple[Any, Any]], x0, *, max_iter: int = 100,
+             xtol: float = 1e-12, ftol: float = 1e-14, mu0: float = 1e-3) -> DenseLMResult:
+    """Levenberg-Marquardt for a small dense problem (tens of unknowns), iterated in numpy.
+
+    `residual_jacobian(x) -> (r (m,), J (m, n))` is the caller's compiled function (typically
+    `jax.jit` of the residual and its `jax.jacfwd`). Marquardt's diagonal damping, divided by 3 after
+    an accepted step and multiplied by 4 after a rejected one; the step is rejected when the cost is
+    not lower or not finite. Stops on a relative step below `xtol`, a relative cost decrease below
+    `ftol`, damping above 1e12 (a local minimum) or `max_iter`.
+
+    Why not `optimistix.LevenbergMarquardt`: for these problems its compilation (20 s for the
+    12-unknown hand-eye refinement on a 2-core CPU) dwarfs the solve; here only the residual and
+    Jacobian are compiled (about 1 s) and the n x n algebra runs in numpy.
+    """
+    x = np.asarray(x0, np.float64)
+    r, J = (np.asarray(a, np.float64) for a in residual_jacobian(x))
+    cost, mu, reason, it, converged = float(r @ r), mu0, "max_iter", 0, False
+    if not np.isfinite(cost):
+        return DenseLMResult(x, r, J, cost, 0, False, "non-finite residuals at the start")
+    for it in range(1, max_iter + 1):  # noqa: B007 (`it` is reported)
+        A, g = J.T @ J, J.T @ r
+        d = np.maximum(np.diag(A), 1e-300)
+        try:
+            step = -np.linalg.solve(A + mu * np.diag(d), g)
+        except np.linalg.LinAlgError:
+            step = np.full_like(x, np.nan)
+        if not np.all(np.isfinite(step)):
+            mu *= 10.0
+            continue
+        r_new, J_new = (np.asarray(a, np.float64) for a in residual_jacobian(x + step))
+        cost_new = float(r_new @ r_new)
+        if np.isfinite(cost_new) and cost_new < cost:
+            small = np.linalg.norm(step) <= xtol * (np.linalg.norm(x) + xtol)
+            flat = cost - cost_new <= ftol * cost
+            x, r, J, cost = x + step, r_new, J_new, cost_new
+            mu = max(mu / 3.0, 1e-12)
+            if small or flat or cost == 0.0:
+                reason = "small step" if small else "small decrease" if flat else "zero cost"
+                converged = True
+                break
+        elif np.linalg.norm(step) <= xtol * (np.linalg.norm(x) + xtol):
+            # Even a tiny step does not lower the cost: x is a minimum to rounding.
+            reason, converged = "small step", True
+            break
+        else:
+            mu *= 4.0
+            if mu > 1e12:
+                reason = "damping at its ceiling (local minimum)"
+                break
+    return DenseLMResult(x, r, J, cost, it, converged, reason)

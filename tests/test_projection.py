@@ -86,45 +86,40 @@ def test_opencv_vector_layouts():
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=0)
 
 
-GRAD_CASES = [
-    ("opencv", 5, False), ("opencv", 5, True), ("opencv", 14, False), ("opencv", 8, "zero-dist"),
-    ("fisheye", 4, False), ("fisheye", 4, "zero-dist"),
-]
+# One jitted function per model with the points as an argument: every gradient check of a model
+# (random and singular points, several coefficient counts of the same length) reuses its
+# compilations, which are what these tests' time is made of.
+_project = {m: jax.jit(lambda X, rv, tv, K_, D_, m=m: diffcam.project_points(X, rv, tv, K_, D_, model=m))
+            for m in ("opencv", "fisheye")}
 
 
-@pytest.mark.parametrize("model,n,special", GRAD_CASES)
-def test_project_points_gradients(model, n, special):
-    X, rvec, tvec, K, D = random_setup(3, n, model)
-    if special is True:
-        rvec = np.zeros(3)
-    if special == "zero-dist":
-        D = np.zeros(n)
-        rvec = np.zeros(3)
-    X = X[:8]
-
-    @jax.jit
-    def f(rv, tv, K_, D_):
-        return diffcam.project_points(X, rv, tv, K_, D_, model=model)
-
-    args = tuple(jnp.asarray(a) for a in (rvec, tvec, K, D))
-    # Forward mode once per model; reverse mode (what calibration uses) everywhere. Each mode is a
-    # separate compilation, which is what this test's time is made of.
-    modes = ("fwd", "rev") if special is False else ("rev",)
-    check_grads(f, args, order=1, modes=modes, atol=1e-4, rtol=1e-5, eps=1e-6)
-    jac = jax.jit(jax.jacrev(f, argnums=(0, 1, 2, 3)))(*args)
+def _check_project_grads(model, X, rvec, tvec, K, D):
+    f = _project[model]
+    args = tuple(jnp.asarray(a) for a in (X, rvec, tvec, K, D))
+    check_grads(f, args, order=1, modes=("fwd", "rev"), atol=1e-4, rtol=1e-5, eps=1e-6)
+    jac = jax.jacrev(f, argnums=(0, 1, 2, 3, 4))(*args)
     assert all(np.all(np.isfinite(np.asarray(j))) for j in jac)
 
 
+@pytest.mark.parametrize("model,n", [("opencv", 5), ("opencv", 14), ("fisheye", 4)])
+def test_project_points_gradients(model, n):
+    # With respect to the points, pose, camera matrix and coefficients, at a random camera and at
+    # the singular points: rvec = 0 (the rotation's exp at zero) and zero distortion.
+    X, rvec, tvec, K, D = random_setup(3, n, model)
+    X = X[:8]
+    _check_project_grads(model, X, rvec, tvec, K, D)
+    _check_project_grads(model, X, np.zeros(3), tvec, K, D)
+    _check_project_grads(model, X, np.zeros(3), tvec, K, np.zeros(n))
+
+
 def test_gradient_wrt_points_at_the_optical_axis():
-    # The fisheye model has a removable singularity at r = 0 (atan(r) / r): gradients must be finite.
+    # The fisheye model has a removable singularity at r = 0 (atan(r) / r): gradients must be finite
+    # and right there (padded to the 8 points of the test above: the same compilation).
     K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
     D = np.array([0.1, -0.02, 0.01, -0.003])
-    X = jnp.array([[0.0, 0.0, 2.0], [1e-9, 0.0, 2.0]])
-    f = jax.jit(lambda P: diffcam.project_points(P, np.zeros(3), np.zeros(3), K, D,
-                                                 model="fisheye"))
-    J = jax.jacfwd(f)(X)
-    assert np.all(np.isfinite(np.asarray(J)))
-    check_grads(f, (X,), order=2, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5, eps=1e-7)
+    X = np.concatenate([[[0.0, 0.0, 2.0], [1e-9, 0.0, 2.0], [0.0, -1e-12, 3.0]],
+                        random_setup(5, 4, "fisheye")[0][:5]])
+    _check_project_grads("fisheye", X, np.zeros(3), np.zeros(3), K, D)
 
 
 def test_float32_inputs_work_without_nan():
