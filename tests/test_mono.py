@@ -166,6 +166,7 @@ def _height_of(vt, vb, h1, h2, method):
 
 
 _grad_height_of = jax.jit(jax.grad(_height_of, argnums=(0, 1, 2, 3)), static_argnums=4)
+_height_jit = {m: jax.jit(functools.partial(_height_of, method=m)) for m in mono.HEIGHT_METHODS}
 
 
 def test_height_range_gradients():
@@ -176,8 +177,7 @@ def test_height_range_gradients():
     cases = [(34.5, m) for m in mono.HEIGHT_METHODS] + [(69.0, "exact"), (90.0, "exact")]
     for x, method in cases:
         vt, vb = _rows(200.0, 81.0, 69.0, x)
-        f = functools.partial(_height_of, method=method)
-        check_grads(f, (vt, vb, h1, h2), order=1, modes=("rev",), eps=1e-4)
+        check_grads(_height_jit[method], (vt, vb, h1, h2), order=1, modes=("rev",), eps=1e-4)
     # The exact solve's implicit gradient equals the closed form's.
     vt, vb = _rows(200.0, 81.0, 69.0, 34.5)
     ge = _grad_height_of(vt, vb, h1, h2, "exact")

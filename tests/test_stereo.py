@@ -198,9 +198,10 @@ def test_depth_chain_is_differentiable_and_consistent():
     params = jnp.array([520.0, 0.12])
     np.testing.assert_allclose(depth_by_formula(params, 13.0), depth_by_triangulation(params, 13.0),
                                rtol=1e-10)
-    check_grads(lambda p: depth_by_formula(p, 13.0), (params,), order=2)
-    check_grads(lambda p: depth_by_triangulation(p, 13.0), (params,), order=1, modes=("rev",),
-                rtol=1e-4)
+    # Jitted: one compilation per derivative instead of op-by-op dispatch of the whole rectification.
+    check_grads(jax.jit(lambda p: depth_by_formula(p, 13.0)), (params,), order=2)
+    check_grads(jax.jit(lambda p: depth_by_triangulation(p, 13.0)), (params,), order=1,
+                modes=("rev",), rtol=1e-4)
     check_grads(lambda d: depth_from_disparity(d, 520.0, 0.12), (jnp.array([3.0, 40.0]),), order=2)
 
 

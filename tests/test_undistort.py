@@ -120,25 +120,19 @@ def test_rational_denominator_zero_is_flagged():
         diffcam.camera_from_opencv(K_HD, MILD * [0, 0, 0, 0, 0]).distortion)))
 
 
-@pytest.mark.parametrize("D,model", [(MILD, "opencv"), (np.zeros(5), "opencv"),
-                                     (RATIONAL, "opencv"), (FISHEYE, "fisheye"),
-                                     (np.zeros(4), "fisheye")])
-def test_gradients_by_implicit_function_theorem(D, model):
-    uv = jnp.array([[100.0, 80.0], [640.0, 360.0], [1100.0, 600.0]])
-
-    @jax.jit
-    def f(D_, uv_):
-        return diffcam.undistort_points(uv_, K_HD, D_, model=model)
-
-    modes = ("fwd", "rev") if np.any(D) else ("rev",)  # forward mode once per lens kind
-    check_grads(f, (jnp.asarray(D), uv), order=1, modes=modes, atol=1e-6, rtol=1e-5, eps=1e-6)
+# One jitted function per model, everything an argument: the checks below share its compilations.
+_undistort = {m: jax.jit(lambda uv_, K_, D_, m=m: diffcam.undistort_points(uv_, K_, D_, model=m))
+              for m in ("opencv", "fisheye")}
+_UV3 = jnp.array([[100.0, 80.0], [640.0, 360.0], [1100.0, 600.0]])
 
 
-def test_gradient_wrt_camera_matrix():
-    uv = jnp.array([[100.0, 80.0], [1100.0, 600.0]])
-    f = jax.jit(lambda K_: diffcam.undistort_points(uv, K_, MILD))
-    check_grads(f, (jnp.asarray(K_HD),), order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-5,
-                eps=1e-4)
+@pytest.mark.parametrize("lenses,model", [((MILD, np.zeros(5)), "opencv"), ((RATIONAL,), "opencv"),
+                                          ((FISHEYE, np.zeros(4)), "fisheye")])
+def test_gradients_by_implicit_function_theorem(lenses, model):
+    # With respect to the pixels, the camera matrix and the coefficients, zero distortion included.
+    for D in lenses:
+        check_grads(_undistort[model], (_UV3, jnp.asarray(K_HD), jnp.asarray(D)), order=1,
+                    modes=("fwd", "rev"), atol=1e-6, rtol=1e-5, eps=1e-6)
 
 
 def test_float32_works_without_nan():
