@@ -39,10 +39,6 @@ SUCCESS, STALLED, MAX_STEPS = 0, 1, 2
 # large N).
 _FAST_STEPS = 8
 _CHUNK = 256
-# Normal equations up to this size are solved by the unrolled Cholesky.
-_UNROLL = 12
-_RJ_MODE = 1
-_BARRIER = True
 
 
 class IKSolution(eqx.Module):
@@ -66,103 +62,62 @@ class IKSolution(eqx.Module):
     status: Int[Array, " B"]
 
 
-def _sum(terms):
-    terms = list(terms)
-    acc = terms[0]
-    for t in terms[1:]:
-        acc = acc + t
-    return acc
-
-
 def _chol_solve(A, b):
-    """Solve `A x = b` for small SPD `A` given as nested lists `A[i][j]` of `(N,)` arrays (one
-    matrix per batch element), by an unrolled Cholesky factorisation: elementwise only."""
-    k = len(b)
-    tiny = jnp.finfo(b[0].dtype).tiny
+    """Solve `A x = b` for one small SPD `A` (k x k) with an unrolled Cholesky factorisation."""
+    k = A.shape[-1]
+    tiny = jnp.finfo(A.dtype).tiny
     L = [[None] * k for _ in range(k)]
     inv = [None] * k
     for j in range(k):
-        s = A[j][j]
-        for p in range(j):
-            s = s - L[j][p] * L[j][p]
+        s = A[j, j] - sum((L[j][p] ** 2 for p in range(j)), start=jnp.zeros((), A.dtype))
         inv[j] = jax.lax.rsqrt(jnp.maximum(s, tiny))
+        L[j][j] = 1.0 / inv[j]
         for i in range(j + 1, k):
-            acc = A[i][j]
-            for p in range(j):
-                acc = acc - L[i][p] * L[j][p]
+            acc = A[i, j] - sum((L[i][p] * L[j][p] for p in range(j)), start=jnp.zeros((), A.dtype))
             L[i][j] = acc * inv[j]
     z = []
     for i in range(k):
-        acc = b[i]
-        for p in range(i):
-            acc = acc - L[i][p] * z[p]
-        z.append(acc * inv[i])
+        z.append((b[i] - sum((L[i][p] * z[p] for p in range(i)), start=jnp.zeros((), A.dtype)))
+                 * inv[i])
     x = [None] * k
     for i in reversed(range(k)):
-        acc = z[i]
-        for p in range(i + 1, k):
-            acc = acc - L[p][i] * x[p]
+        acc = z[i] - sum((L[p][i] * x[p] for p in range(i + 1, k)), start=jnp.zeros((), A.dtype))
         x[i] = acc * inv[i]
-    return x
+    return jnp.stack(x)
 
 
 def _spd_solve(A, b):
-    if len(b) <= _UNROLL:
+    if A.shape[-1] <= 12:
         return _chol_solve(A, b)
-    # Larger systems: LAPACK, batch leading.
-    Am = jnp.stack([jnp.stack(row, axis=-1) for row in A], axis=-2)
-    x = jnp.linalg.solve(Am, jnp.stack(b, axis=-1)[..., None])[..., 0]
-    return [x[..., i] for i in range(len(b))]
+    return jnp.linalg.solve(A, b)
+
+
+def _lm_direction(J, r, mu):
+    m, n = J.shape
+    if m <= n:
+        A = J @ J.T
+        lam = mu * (jnp.trace(A) / m + jnp.finfo(J.dtype).eps)
+        y = _spd_solve(A + lam * jnp.eye(m, dtype=J.dtype), r)
+        return -(J.T @ y)
+    A = J.T @ J
+    d = jnp.diagonal(A)
+    lam = mu * (d + jnp.finfo(J.dtype).eps * (jnp.max(d) + 1.0))
+    return -_spd_solve(A + jnp.diag(lam), J.T @ r)
 
 
 def _lm_step(J, r, mu, q, lo, hi):
-    """LM steps of the batch, `dq (n, N)`: the minimum-norm form when m <= n, Marquardt-scaled otherwise.
-
-    Structure of arrays: `J (m, n, N)`, `r (m, N)`, `q (n, N)`, the batch on the minor (contiguous)
-    axis, and every product of the normal equations written out as sums of elementwise products over
-    Python loops. XLA on CPU fuses the whole step into a few vectorised loops over the batch, where
-    `J @ J.T` under vmap becomes one tiny batched dot per target (the old form spent more time there
-    than in the kinematics).
+    """LM step for one target: the minimum-norm form when m <= n, Marquardt-scaled otherwise.
 
     Coordinates that sit on a bound and whose gradient points out of the box are frozen (their
     Jacobian columns zeroed) before the step is solved for the others: clipping alone would cut the
     step to a non-descent direction and stall LM on the bound (a length at its minimum, say).
     """
-    m, n = J.shape[0], J.shape[1]
-    dtype = J.dtype
-    eps = jnp.finfo(dtype).eps
-    Jl = [[J[i, j] for j in range(n)] for i in range(m)]
-    rl = [r[i] for i in range(m)]
-    g = [_sum(Jl[i][j] * rl[i] for i in range(m)) for j in range(n)]
-    out = [((q[j] <= lo[j]) & (g[j] > 0)) | ((q[j] >= hi[j]) & (g[j] < 0)) for j in range(n)]
-    Jl = [[jnp.where(out[j], 0.0, Jl[i][j]) for j in range(n)] for i in range(m)]
-    if m <= n:
-        A = [[None] * m for _ in range(m)]
-        for i in range(m):
-            for k in range(i + 1):
-                A[i][k] = A[k][i] = _sum(Jl[i][j] * Jl[k][j] for j in range(n))
-        lam = mu * (_sum(A[i][i] for i in range(m)) / m + eps)
-        A = [[A[i][k] + lam if i == k else A[i][k] for k in range(m)] for i in range(m)]
-        y = _spd_solve(A, rl)
-        dq = [-_sum(Jl[i][j] * y[i] for i in range(m)) for j in range(n)]
-    else:
-        A = [[None] * n for _ in range(n)]
-        for j in range(n):
-            for k in range(j + 1):
-                A[j][k] = A[k][j] = _sum(Jl[i][j] * Jl[i][k] for i in range(m))
-        dmax = A[0][0]
-        for j in range(1, n):
-            dmax = jnp.maximum(dmax, A[j][j])
-        floor = eps * (dmax + 1.0)
-        A = [[A[j][k] + mu * (A[j][j] + floor) if j == k else A[j][k] for k in range(n)]
-             for j in range(n)]
-        gm = [jnp.where(out[j], 0.0, g[j]) for j in range(n)]
-        dq = [-x for x in _spd_solve(A, gm)]
-    return jnp.stack([jnp.where(out[j], 0.0, dq[j]) for j in range(n)])
+    g = J.T @ r
+    out = ((q <= lo) & (g > 0)) | ((q >= hi) & (g < 0))
+    return jnp.where(out, 0.0, _lm_direction(jnp.where(out[None, :], 0.0, J), r, mu))
 
 
 class _State(eqx.Module):
-    # Structure of arrays, batch last: q (n, N), r (m, N), J (m, n, N), the rest (N,).
     q: Array
     r: Array
     J: Array
@@ -174,27 +129,21 @@ class _State(eqx.Module):
     nu: Array
 
 
-def _residual_and_jacobian(forward_fn, q, targets):
-    """`r (m, N)` and `J (m, n, N)` at `q (n, N)`: `jax.jacfwd` of the flattened forward function,
-    vmapped with the batch as the minor axis of inputs and outputs."""
-
+def _residual_and_jacobian(forward_fn, q, target):
     def f(q):
-        r = jnp.ravel(forward_fn(q))
+        r = jnp.ravel(forward_fn(q)) - target
         return r, r
 
-    if _RJ_MODE == 0:
-        J, r = jax.vmap(jax.jacfwd(f, has_aux=True), in_axes=1, out_axes=-1)(q)
-        return r - targets, J
-    J, r = jax.vmap(jax.jacfwd(f, has_aux=True))(q.T)
-    return r.T - targets, jnp.moveaxis(J, 0, -1)
+    J, r = jax.jacfwd(f, has_aux=True)(q)
+    return r, J
 
 
 def _init(forward_fn, targets, q0, lo, hi, atol, mu0):
-    q = jnp.clip(q0, lo[:, None], hi[:, None])
-    r, J = _residual_and_jacobian(forward_fn, q, targets)
-    cost = jnp.sum(r * r, axis=0)
+    q = jnp.clip(q0, lo, hi)
+    r, J = jax.vmap(lambda q, t: _residual_and_jacobian(forward_fn, q, t))(q, targets)
+    cost = jnp.sum(r * r, axis=-1)
     ok = cost <= atol**2
-    N = q.shape[-1]
+    N = q.shape[0]
     return _State(q=q, r=r, J=J, cost=cost, mu=jnp.full((N,), mu0, q.dtype), done=ok,
                   status=jnp.where(ok, SUCCESS, MAX_STEPS).astype(jnp.int32),
                   it=jnp.zeros((N,), jnp.int32), nu=jnp.full((N,), 2.0, q.dtype))
@@ -203,9 +152,9 @@ def _init(forward_fn, targets, q0, lo, hi, atol, mu0):
 def _iterate(forward_fn, targets, state, lo, hi, atol, n_steps, xtol, ftol, max_steps):
     """Up to `n_steps` LM iterations of the batch, stopping early once all are done; a target is done
     after `max_steps` iterations of its own."""
+    rj = jax.vmap(lambda q, t: _residual_and_jacobian(forward_fn, q, t))
+    step = jax.vmap(_lm_step, in_axes=(0, 0, 0, 0, None, None))
     mu_max = 1e12
-    m, n = state.J.shape[0], state.J.shape[1]
-    lo_c, hi_c = lo[:, None], hi[:, None]
 
     def cond(c):
         k, s = c
@@ -213,27 +162,23 @@ def _iterate(forward_fn, targets, state, lo, hi, atol, n_steps, xtol, ftol, max_
 
     def body(c):
         k, s = c
-        dq = _lm_step(s.J, s.r, s.mu, s.q, lo, hi)
-        q_new = jnp.clip(s.q + dq, lo_c, hi_c)
-        if _BARRIER:
-            q_new = jax.lax.optimization_barrier(q_new)
-        r_new, J_new = _residual_and_jacobian(forward_fn, q_new, targets)
-        if _BARRIER:
-            r_new, J_new = jax.lax.optimization_barrier((r_new, J_new))
-        cost_new = jnp.sum(r_new * r_new, axis=0)
+        dq = step(s.J, s.r, s.mu, s.q, lo, hi)
+        q_new = jnp.clip(s.q + dq, lo, hi)
+        r_new, J_new = rj(q_new, targets)
+        cost_new = jnp.sum(r_new * r_new, axis=-1)
         # A NaN cost (the model outside its domain) compares False: a rejected step.
         accept = (cost_new < s.cost) & ~s.done
-        sel = lambda a, b: jnp.where(accept, a, b)
+        sel = lambda a, b: jnp.where(accept.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
         moved = q_new - s.q
-        small_step = jnp.sum(moved * moved, axis=0) <= xtol**2 * (jnp.sum(s.q * s.q, axis=0) + xtol)
+        small_step = jnp.sum(moved * moved, axis=-1) <= xtol**2 * (jnp.sum(s.q * s.q, axis=-1) + xtol)
         small_decrease = accept & (s.cost - cost_new <= ftol * s.cost)
         cost = jnp.where(accept, cost_new, s.cost)
         # Nielsen's damping update from the gain ratio rho = actual / predicted (Gauss-Newton model)
         # decrease: a poor model (large residual, curved problem) keeps the damping up, where a plain
         # "divide on success" rule falls back to Gauss-Newton steps that overshoot and converge only
-        # linearly. The model J dq is written out elementwise, like the step.
-        model = [s.r[i] + _sum(s.J[i, j] * moved[j] for j in range(n)) for i in range(m)]
-        predicted = s.cost - _sum(x * x for x in model)
+        # linearly.
+        model = s.r + jnp.einsum("nij,nj->ni", s.J, q_new - s.q)
+        predicted = s.cost - jnp.sum(model * model, axis=-1)
         rho = (s.cost - cost_new) / jnp.where(predicted > 0, predicted, jnp.inf)
         shrink = jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
         mu = jnp.where(accept, jnp.maximum(s.mu * shrink, 1e-15), s.mu * s.nu)
@@ -258,25 +203,24 @@ def _run(forward_fn, targets, q0, lo, hi, atol, max_steps, mu0, xtol, ftol, fast
          chunk):
     """The whole batched LM in one computation (one compilation per problem and batch size).
 
-    `targets (m, N)` and `q0 (n, N)` are batch-last. The whole batch iterates `fast_steps` times
-    (most targets converge by then); after that only the unfinished ones do, in rounds: up to `chunk`
-    of them are gathered into a small batch that iterates up to `phase_steps` times and is scattered
-    back, so that a few slow targets do not keep every finished one iterating. (Host-side compaction
-    into shrinking batches would recompile for every batch size and synchronise with the host after
-    every phase.)
+    The whole batch iterates `fast_steps` times (most targets converge by then); after that only the
+    unfinished ones do, in rounds: up to `chunk` of them are gathered into a small batch that iterates
+    up to `phase_steps` times and is scattered back, so that a few slow targets do not keep every
+    finished one iterating. (Host-side compaction into shrinking batches would recompile for every
+    batch size and synchronise with the host after every phase.)
     """
     it = lambda s, t, k: _iterate(forward_fn, t, s, lo, hi, atol, k, xtol, ftol, max_steps)
     # The step counts are traced (not static): other limits reuse the same compilation.
     s = it(_init(forward_fn, targets, q0, lo, hi, atol, mu0), targets, fast_steps)
-    if chunk >= targets.shape[-1]:
+    if chunk >= targets.shape[0]:
         return it(s, targets, max_steps)
 
     def round_(s):
         todo = ~s.done
         # Padding repeats an unfinished index: its duplicates compute the same values.
         (idx,) = jnp.nonzero(todo, size=chunk, fill_value=jnp.argmax(todo))
-        part = it(jax.tree.map(lambda a: a[..., idx], s), targets[:, idx], phase_steps)
-        return jax.tree.map(lambda a, b: a.at[..., idx].set(b), s, part)
+        part = it(jax.tree.map(lambda a: a[idx], s), targets[idx], phase_steps)
+        return jax.tree.map(lambda a, b: a.at[idx].set(b), s, part)
 
     return jax.lax.while_loop(lambda s: ~jnp.all(s.done), round_, s)
 
@@ -407,12 +351,12 @@ def solve_ik(
     flat_t = jnp.repeat(targets.reshape(B, m), S, axis=0)
     N = B * S
     chunk = N if N <= 2 * _CHUNK else max(_CHUNK, N // 16)
-    st = _run(forward_fn, flat_t.T, q0.reshape(N, n).T, lo, hi, jnp.asarray(atol, dtype),
+    st = _run(forward_fn, flat_t, q0.reshape(N, n), lo, hi, jnp.asarray(atol, dtype),
               jnp.asarray(int(max_steps), jnp.int32), jnp.asarray(damping, dtype),
               jnp.asarray(xtol, dtype), jnp.asarray(ftol, dtype),
               jnp.asarray(min(_FAST_STEPS, int(max_steps)), jnp.int32),
               jnp.asarray(max(1, int(phase_steps)), jnp.int32), chunk)
-    q, res = st.q.T.reshape(B, S, n), jnp.sqrt(st.cost).reshape(B, S)
+    q, res = st.q.reshape(B, S, n), jnp.sqrt(st.cost).reshape(B, S)
     it, status = st.it.reshape(B, S), st.status.reshape(B, S)
     best = jnp.argmin(jnp.where(jnp.isnan(res), jnp.inf, res), axis=1)
     take = lambda a: jnp.take_along_axis(a, best.reshape((B, 1) + (1,) * (a.ndim - 2)), axis=1)[:, 0]

@@ -30,7 +30,6 @@ straight pose in float32 and float64.
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -41,7 +40,6 @@ from .._custom_types import Array, Bool, Float
 # 1e-20, and above it the exact formulas lose at most eps / 0.05^2 (relative) to cancellation in their
 # derivatives: ~1e-13 in float64, ~5e-5 in float32.
 _TAYLOR = 0.05
-_BARRIER = True
 
 
 def _small(a):
@@ -310,12 +308,7 @@ def cc_chain_forward(q: Float[Array, "*batch n 3"], *, check: bool = True) -> Fl
 
 
 def _segment_scalars(alpha, beta, length):
-    """Trig terms and tip position of segment(s), as separate scalar arrays (no 3x3 matrices).
-
-    **Returns:** `((sin a, 1 - cos a, cos b, sin b), (f, s), (px, py, pz))` with `f = (1 - cos a) / a`
-    and `s = sin a / a` (Taylor branches near the straight pose).
-    """
-    # Half angles: no cancellation in 1 - cos a, and 4 transcendental calls per segment.
+    """Trig terms and tip position of segment(s), as separate scalar arrays (no 3x3 matrices)."""
     sh, ch = jnp.sin(0.5 * alpha), jnp.cos(0.5 * alpha)
     cb, sb = jnp.cos(beta), jnp.sin(beta)
     vers = 2.0 * sh * sh  # 1 - cos(alpha)
@@ -325,25 +318,7 @@ def _segment_scalars(alpha, beta, length):
     f = jnp.where(small, _versinc_taylor(alpha, alpha * alpha), vers / safe)
     s = jnp.where(small, _sinc_taylor(alpha * alpha), sa / safe)
     lf = length * f
-    return (sa, vers, cb, sb), (f, s), (lf * cb, lf * sb, length * s)
-
-
-def _segment_dscalars(alpha, sa, vers):
-    """`f'(a)` and `s'(a)` of `_segment_scalars` from its trig terms (no more transcendental calls).
-
-    The exact branches divide smooth numerators by the safe `alpha` (double where); they lose
-    ~eps / 0.05^2 to cancellation at the threshold, the Taylor ones are exact to < 1e-20 below it.
-    """
-    a2 = alpha * alpha
-    small = _small(alpha)
-    safe = _safe(alpha)
-    ss = safe * safe
-    # sum_k (-1)^k (2k+1) a^(2k) / (2k+2)!  and  -a/3 (1 - a^2/10 (1 - a^2/28 (1 - a^2/54)))
-    df_t = 0.5 - a2 / 8.0 + a2 * a2 / 144.0 - a2**3 / 5760.0 + a2**4 / 403200.0
-    ds_t = -alpha / 3.0 * (1.0 - a2 / 10.0 * (1.0 - a2 / 28.0 * (1.0 - a2 / 54.0)))
-    df = jnp.where(small, df_t, (alpha * sa - vers) / ss)
-    ds = jnp.where(small, ds_t, (alpha * (1.0 - vers) - sa) / ss)
-    return df, ds
+    return (sa, vers, cb, sb), (lf * cb, lf * sb, length * s)
 
 
 def _rotate(trig, v):
@@ -360,78 +335,26 @@ def _rotate(trig, v):
     )
 
 
-def _chain_tip(q):
-    """Tip `p = v_1` of the chain, `v_k = p_k + R_k v_{k+1}`, with the intermediate terms."""
-    n = q.shape[-2]
-    segs = [_segment_scalars(q[..., k, 0], q[..., k, 1], q[..., k, 2]) for k in range(n)]
-    acc = segs[n - 1][2]
-    rots = [None] * n  # R_k v_{k+1}, in segment k's base frame
-    for k in range(n - 2, -1, -1):
-        rots[k] = _rotate(segs[k][0], acc)
-        acc = tuple(pi + ri for pi, ri in zip(segs[k][2], rots[k]))
-    return acc, segs, rots
-
-
-@jax.custom_jvp
-def _chain_position(q):
-    return jnp.stack(_chain_tip(q)[0], axis=-1)
-
-
-@_chain_position.defjvp
-def _chain_position_jvp(primals, tangents):
-    # Analytic tangent of the tip (what jacfwd / jvp / grad then use: XLA's autodiff of the Horner form
-    # re-derives every trig product per tangent). With M_k = R_1 ... R_{k-1},
-    #     dp/dq_k = M_k (dp_k/dq_k + omega_k x (R_k v_{k+1})),
-    # omega_alpha = (-sin b, cos b, 0), omega_beta = e_z - R e_z, omega_l = 0 (see `cc_jacobian`), and
-    # the sum over k is folded from the tip down like the position: t_k = w_k + R_k t_{k+1}. The rule
-    # is linear in the tangent, so reverse mode transposes it; it is itself plain jnp code, so higher
-    # derivatives differentiate through it.
-    (q,), (dq,) = primals, tangents
-    acc, segs, rots = _chain_tip(q)
-    n = q.shape[-2]
-    if _BARRIER:
-        acc, segs, rots = jax.lax.optimization_barrier((acc, segs, rots))
-    t = None
-    for k in range(n - 1, -1, -1):
-        (sa, vers, cb, sb), (f, s), _ = segs[k]
-        a, l = q[..., k, 0], q[..., k, 2]
-        da, db, dl = dq[..., k, 0], dq[..., k, 1], dq[..., k, 2]
-        df, ds = _segment_dscalars(a, sa, vers)
-        lda, ldb = l * da, l * db
-        w = [cb * df * lda - sb * f * ldb + cb * f * dl,
-             sb * df * lda + cb * f * ldb + sb * f * dl,
-             ds * lda + s * dl]
-        if k < n - 1:
-            ox, oy, oz = -sb * da - cb * sa * db, cb * da - sb * sa * db, vers * db
-            ux, uy, uz = rots[k]
-            rt = _rotate(segs[k][0], t)
-            w = [w[0] + oy * uz - oz * uy + rt[0],
-                 w[1] + oz * ux - ox * uz + rt[1],
-                 w[2] + ox * uy - oy * ux + rt[2]]
-        t = w
-    return jnp.stack(acc, axis=-1), jnp.stack(t, axis=-1)
-
-
-def _chain_position_plain(q):
-    # The same formula without the custom rule: the reference of the analytic tangent in the tests.
-    return jnp.stack(_chain_tip(q)[0], axis=-1)
-
-
 def cc_chain_position(q: Float[Array, "*batch n 3"], *, check: bool = False) -> Float[Array, "*batch 3"]:
     """Tip position of a piecewise-CC chain; the cheap forward function for position IK.
 
     Equal to `cc_chain_forward(q)[..., :3, 3]`, computed from the tip down,
     `p = p1 + R1 (p2 + R2 (p3 + ...))`, with each `R_k v` by Rodrigues' formula about the bending axis,
-    so that no 3x3 matrix is formed. Its derivatives (`jax.jvp`, `jacfwd`, `grad`, any order) use the
-    analytic tip Jacobian `dp/dq_k = R_1..R_{k-1} (dp_k/dq_k + omega_k x R_k v_{k+1})`, finite at the
-    straight pose. Unvalidated by default: it is meant for `fitting.solve_ik`, whose bounds keep
-    lengths positive.
+    so that no 3x3 matrix is formed (this is what `jax.jacfwd` then differentiates, n tangents at a
+    time). Unvalidated by default: it is meant for `fitting.solve_ik`, whose bounds keep lengths
+    positive.
     """
     a, b, l = _split(q)
-    q = _checks.as_float_array(q, "q")
     if check:
-        q = jnp.stack([a, b, _check_q(a, b, l)], axis=-1)
-    return _chain_position(q)
+        l = _check_q(a, b, l)
+    n = q.shape[-2]
+    segs = [_segment_scalars(a[..., k], b[..., k], l[..., k]) for k in range(n)]
+    acc = segs[n - 1][1]
+    for k in range(n - 2, -1, -1):
+        trig, p = segs[k]
+        rot = _rotate(trig, acc)
+        acc = tuple(pi + ri for pi, ri in zip(p, rot))
+    return jnp.stack(acc, axis=-1)
 
 
 # --------------------------------------------------------------------------------------------------
