@@ -13,11 +13,12 @@ from jax import lax
 
 
 def fenced(pred, fn, *operands):
-    """`fn(*operands)` where `pred` holds (NaN elsewhere), behind a control-flow boundary.
+    """`fn(*operands)` where `pred` holds (NaN, or 0 for integer outputs, elsewhere), behind a
+    control-flow boundary.
 
     `pred` must be a run-time value (e.g. "the focal length is finite"): a constant would be folded
     away together with the boundary.
     """
     shapes = jax.eval_shape(fn, *operands)
-    nan = lambda *_: jax.tree.map(lambda t: jnp.full(t.shape, jnp.nan, t.dtype), shapes)
-    return lax.cond(pred, fn, nan, *operands)
+    fill = lambda t: jnp.full(t.shape, jnp.nan if jnp.issubdtype(t.dtype, jnp.inexact) else 0, t.dtype)
+    return lax.cond(pred, fn, lambda *_: jax.tree.map(fill, shapes), *operands)

@@ -40,6 +40,7 @@ import numpy as np
 from jax import lax
 
 from ._custom_types import Array, Float
+from ._fusion import fenced
 
 __all__ = ["METHODS", "cost_volume", "disparity", "sgm_aggregate"]
 
@@ -51,42 +52,59 @@ _BIG = 1 << 14  # out-of-range candidates: worse than any real cost, and still s
 
 
 # --------------------------------------------------------------------------------------------------
+# Layout. Every volume is stored disparity-major, (H, D, W): each disparity's slice is a contiguous
+# image, a minimum over disparities is an elementwise minimum of D rows (XLA's CPU backend vectorises
+# that along x; a reduction over a minor axis of 16-64 it does not), and a vertical SGM step works on
+# one contiguous (D, W) slab. The horizontal paths see the volume transposed to (W, D, H).
+
 # small image helpers (all static-shaped, all jittable)
 
 
 def _box_mean(img, r_y, r_x):
-    """Mean over a (2 r_y + 1) x (2 r_x + 1) window, edges replicated (separable box sums)."""
-    p = jnp.pad(img, ((r_y, r_y), (r_x, r_x)) + ((0, 0),) * (img.ndim - 2), mode="edge")
-    c = jnp.cumsum(p, axis=0)
-    c = jnp.concatenate([jnp.zeros_like(c[:1]), c], axis=0)
-    s = c[2 * r_y + 1:] - c[: -2 * r_y - 1]
-    c = jnp.cumsum(s, axis=1)
-    c = jnp.concatenate([jnp.zeros_like(c[:, :1]), c], axis=1)
-    s = c[:, 2 * r_x + 1:] - c[:, : -2 * r_x - 1]
+    """Mean over a (2 r_y + 1) x (2 r_x + 1) window of an (H, W) image, edges replicated.
+
+    Separable sums of shifted slices: for these small windows cheaper than cumulative sums, which
+    XLA's CPU backend lowers to a slow scan.
+    """
+    H, W = img.shape
+    p = jnp.pad(img, ((r_y, r_y), (r_x, r_x)), mode="edge")
+    s = sum(p[i:i + H] for i in range(2 * r_y + 1))
+    s = sum(s[:, j:j + W] for j in range(2 * r_x + 1))
     return s / ((2 * r_y + 1) * (2 * r_x + 1))
 
 
 def _shifts_right(img, D, fill):
-    """`[out_d for d < D]`, `out_d[:, x] = img[:, x - d]`: static slices of one padded copy, which
-    XLA fuses into the consumer (per-d concatenations would each materialise)."""
-    W = img.shape[1]
-    pad = jnp.full(img.shape[:1] + (D,) + img.shape[2:], fill, img.dtype)
-    p = jnp.concatenate([pad, img], axis=1)
-    return [p[:, D - d:D - d + W] for d in range(D)]
+    """`[out_d for d < D]`, `out_d[..., x] = img[..., x - d]` (`fill` where `x < d`): static slices
+    of one padded copy, which XLA fuses into the consumer (per-d concatenations would each
+    materialise)."""
+    W = img.shape[-1]
+    pad = jnp.full(img.shape[:-1] + (D,), fill, img.dtype)
+    p = jnp.concatenate([pad, img], axis=-1)
+    return [p[..., D - d:D - d + W] for d in range(D)]
 
 
-def _shifts_left(img, D, fill):
-    """`[out_d for d < D]`, `out_d[:, x] = img[:, x + d]`."""
-    W = img.shape[1]
-    pad = jnp.full(img.shape[:1] + (D,) + img.shape[2:], fill, img.dtype)
-    p = jnp.concatenate([img, pad], axis=1)
-    return [p[:, d:d + W] for d in range(D)]
+def _min_over_d(S, fn=lambda d, s: s):
+    """`min_d fn(d, S[:, d])` over the disparity axis of a volume (H, D, W) (or (D, N) slabs with
+    `S[d]` for 2-D input), as a chain of elementwise minima of slices.
+
+    XLA's CPU backend vectorises a reduction over a middle axis only up to a length of about 32; past
+    it the reduction is 20-40x slower (1.0 ms at 32 disparities, 37 ms at 48 on a 450 x 375 volume),
+    while this chain stays at 1.5-3 ms. Slicing before computing matters too: the same chain over
+    slices of a computed volume (e.g. a broadcast `where`) ran 10x slower.
+    """
+    take = (lambda d: S[d]) if S.ndim == 2 else (lambda d: S[:, d])
+    return functools.reduce(jnp.minimum, [fn(d, take(d)) for d in range(S.shape[-2])])
+
+
+def _valid(W, D):
+    """(D, W): candidate `x - d` inside the right image."""
+    return jnp.arange(W)[None, :] >= jnp.arange(D)[:, None]
 
 
 def _census_bits(img, ref, r_y, r_x):
     """Census bit planes `img[p + o] > ref[p]` for all offsets o != 0 in the window, packed.
 
-    **Returns:** `(H, W, words)` uint32 and the number of bits.
+    **Returns:** `(words, H, W)` uint32 and the number of bits.
     """
     H, W = img.shape
     p = jnp.pad(img, ((r_y, r_y), (r_x, r_x)), mode="edge")
@@ -95,7 +113,7 @@ def _census_bits(img, ref, r_y, r_x):
         for dx in range(-r_x, r_x + 1):
             if dy == 0 and dx == 0:
                 continue
-            nb = lax.dynamic_slice(p, (r_y + dy, r_x + dx), (H, W))
+            nb = p[r_y + dy:r_y + dy + H, r_x + dx:r_x + dx + W]
             acc = acc | ((nb > ref).astype(jnp.uint32) << nbit)
             nbit += 1
             total += 1
@@ -104,35 +122,30 @@ def _census_bits(img, ref, r_y, r_x):
                 acc, nbit = jnp.zeros((H, W), jnp.uint32), 0
     if nbit:
         words.append(acc)
-    return jnp.stack(words, axis=-1), total
+    return jnp.stack(words), total
 
 
 def _hamming_volume(cl, cr, D):
-    """`C[y, x, d] = popcount(cl[y, x] ^ cr[y, x - d])`, uint16, `_BIG` where `x - d < 0`."""
+    """`C[y, d, x] = popcount(cl[y, x] ^ cr[y, x - d])` (float32; garbage where `x < d`)."""
     vols = []
     for crd in _shifts_right(cr, D, 0):
         x = cl ^ crd
-        h = lax.population_count(x[..., 0]).astype(jnp.uint16)
-        for k in range(1, x.shape[-1]):
-            h = h + lax.population_count(x[..., k]).astype(jnp.uint16)
-        vols.append(h)
-    return jnp.where(_valid_x(cl.shape[1], D)[None], jnp.stack(vols, axis=-1), jnp.uint16(_BIG))
-
-
-def _valid_x(W, D):
-    x = jnp.arange(W)[:, None]
-    return x >= jnp.arange(D)[None, :]  # (W, D): candidate x - d inside the right image
+        h = lax.population_count(x[0])
+        for k in range(1, x.shape[0]):
+            h = h + lax.population_count(x[k])
+        vols.append(h.astype(jnp.float32))
+    return jnp.stack(vols, axis=1)
 
 
 # --------------------------------------------------------------------------------------------------
-# matching costs, normalised to [0, 1] (invalid candidates: _BIG after quantisation)
+# matching costs, normalised to [0, 1], disparity-major (H, D, W) (1 where x - d < 0)
 
 
 def _cost_census(L, R, D, window):
     wy, wx = window
     cl, n = _census_bits(L, L, wy // 2, wx // 2)
     cr, _ = _census_bits(R, R, wy // 2, wx // 2)
-    return _hamming_volume(cl, cr, D).astype(jnp.float32) / n
+    return _hamming_volume(cl, cr, D) / n
 
 
 def _cost_census_mean(L, R, D, window, small_window, texture):
@@ -145,34 +158,31 @@ def _cost_census_mean(L, R, D, window, small_window, texture):
         cl, n = _census_bits(L, ml, wy // 2, wx // 2)
         cr, _ = _census_bits(R, mr, wy // 2, wx // 2)
         # the centre pixel against the mean is information too (it is no longer the reference)
-        cl = jnp.concatenate([cl, (L > ml).astype(jnp.uint32)[..., None]], -1)
-        cr = jnp.concatenate([cr, (R > mr).astype(jnp.uint32)[..., None]], -1)
-        return _hamming_volume(cl, cr, D).astype(jnp.float32) / (n + 1)
+        cl = jnp.concatenate([cl, (L > ml).astype(jnp.uint32)[None]], 0)
+        cr = jnp.concatenate([cr, (R > mr).astype(jnp.uint32)[None]], 0)
+        return _hamming_volume(cl, cr, D) / (n + 1)
 
     big, small = one(window), one(small_window)
     r = small_window[0] // 2
     var = _box_mean(L * L, r, r) - _box_mean(L, r, r) ** 2
     flat = var < texture**2
-    return jnp.where(flat[..., None], big, small)
+    return jnp.where(flat[:, None, :], big, small)
 
 
 def _cost_sad(L, R, D, sad_window):
     r = sad_window // 2
-    ad = jnp.stack([jnp.abs(L - Rd) for Rd in _shifts_right(R, D, 0.0)], axis=-1)
-    return _box_mean(ad, r, r) / 255.0
+    # the box sum over y and x of |L - R_d|, all disparities at once on the (H, D, W) volume
+    ad = jnp.stack([jnp.abs(L - Rd) for Rd in _shifts_right(R, D, 0.0)], axis=1)
+    H, _, W = ad.shape
+    p = jnp.pad(ad, ((r, r), (0, 0), (r, r)), mode="edge")
+    s = sum(p[i:i + H] for i in range(2 * r + 1))
+    s = sum(s[..., j:j + W] for j in range(2 * r + 1))
+    return s / ((2 * r + 1) ** 2 * 255.0)
 
 
-def cost_volume(left, right, max_disparity: int, method: str = "census", *, window=(7, 9),
-                small_window=(5, 5), sad_window: int = 5, alpha: float = 0.3,
-                lambda_sad: float = 10.0, lambda_census: float = 15.0, texture: float = 6.0):
-    """The matching cost `C[y, x, d]` in `[0, 1]` (float32, 1 where `x - d < 0`); see the module.
-
-    `left`, `right` are (H, W) float grey images; `window` is the Census `(rows, cols)`,
-    `small_window` the small window of `"census-mean"`, `alpha` the SAD weight of `"sad-census"`.
-    """
-    D = int(max_disparity)
-    L = left.astype(jnp.float32)
-    R = right.astype(jnp.float32)
+def _cost(L, R, D, method, window, small_window, sad_window, alpha, lambda_sad, lambda_census,
+          texture):
+    """The normalised cost volume (H, D, W) in [0, 1], 1 where `x - d < 0`."""
     if method == "sad":
         c = _cost_sad(L, R, D, sad_window)
     elif method == "census":
@@ -185,7 +195,21 @@ def cost_volume(left, right, max_disparity: int, method: str = "census", *, wind
         c = alpha * (1 - jnp.exp(-s / lambda_sad)) + (1 - alpha) * (1 - jnp.exp(-h / lambda_census))
     else:
         raise ValueError(f"unknown cost {method!r}; choose from {COST_METHODS}")
-    return jnp.where(_valid_x(L.shape[1], D)[None], jnp.clip(c, 0.0, 1.0), 1.0)
+    return jnp.where(_valid(L.shape[1], D)[None], jnp.clip(c, 0.0, 1.0), 1.0)
+
+
+def cost_volume(left, right, max_disparity: int, method: str = "census", *, window=(7, 9),
+                small_window=(5, 5), sad_window: int = 5, alpha: float = 0.3,
+                lambda_sad: float = 10.0, lambda_census: float = 15.0, texture: float = 6.0):
+    """The matching cost `C[y, x, d]` in `[0, 1]` (float32, 1 where `x - d < 0`); see the module.
+
+    `left`, `right` are (H, W) float grey images; `window` is the Census `(rows, cols)`,
+    `small_window` the small window of `"census-mean"`, `alpha` the SAD weight of `"sad-census"`.
+    (The matcher itself keeps the volume disparity-major, `(H, D, W)`.)
+    """
+    c = _cost(left.astype(jnp.float32), right.astype(jnp.float32), int(max_disparity), method,
+              window, small_window, sad_window, alpha, lambda_sad, lambda_census, texture)
+    return jnp.swapaxes(c, 1, 2)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -193,56 +217,67 @@ def cost_volume(left, right, max_disparity: int, method: str = "census", *, wind
 
 
 def _path_step(prev, c, p1, p2):
-    """One SGM recursion step for a batch of pixels: prev, c (N, D) uint16 -> L (N, D)."""
-    m = jnp.min(prev, axis=-1, keepdims=True)
-    big = jnp.full_like(prev[:, :1], _BIG)
-    up = jnp.concatenate([prev[:, 1:], big], axis=-1)  # L(d + 1)
-    dn = jnp.concatenate([big, prev[:, :-1]], axis=-1)  # L(d - 1)
+    """One SGM recursion step for a slab of pixels: prev, c (D, N) uint16 -> L (D, N)."""
+    # The minimum over disparities behind a fence: XLA would otherwise fuse its chain of D minima
+    # into each of the D outputs (D^2 work).
+    m = fenced(p2 > 0, _min_over_d, prev)[None]
+    big = jnp.full_like(prev[:1], _BIG)
+    up = jnp.concatenate([prev[1:], big], axis=0)  # L(d + 1)
+    dn = jnp.concatenate([big, prev[:-1]], axis=0)  # L(d - 1)
     best = jnp.minimum(jnp.minimum(prev, jnp.minimum(up, dn) + p1), m + p2)
     return c + (best - m)
 
 
 def _shift_cols(a, s):
-    """Shift a (W, D) row of path costs by s columns, zeros entering (a path starting afresh)."""
-    z = jnp.zeros_like(a[:1])
+    """Shift a (D, W) slab of path costs by s columns, zeros entering (a path starting afresh)."""
+    z = jnp.zeros_like(a[:, :1])
     if s == 1:
-        return jnp.concatenate([z, a[:-1]], axis=0)  # from x - 1
-    return jnp.concatenate([a[1:], z], axis=0)  # from x + 1
+        return jnp.concatenate([z, a[:, :-1]], axis=1)  # from x - 1
+    return jnp.concatenate([a[:, 1:], z], axis=1)  # from x + 1
 
 
-def sgm_aggregate(C, p1: int, p2: int, paths: int = 8):
-    """Sum of the SGM path costs of a uint16 cost volume `C` (H, W, D); `paths` is 4 or 8."""
-    p1 = jnp.uint16(p1)
-    p2 = jnp.uint16(p2)
+def _scan_paths(C, acc, p1, p2, diagonals, reverse):
+    """Path costs along the leading axis of C (N, D, M) (both diagonals too if asked), summed and
+    added to `acc` (same shape, or None) inside the scan: no separate pass over the volume."""
 
-    def horizontal(reverse):
-        def step(prev, c):
-            L = _path_step(prev, c, p1, p2)
-            return L, L
-
-        Ct = jnp.swapaxes(C, 0, 1)  # (W, H, D): scan over columns
-        _, out = lax.scan(step, jnp.zeros_like(Ct[0]), Ct, reverse=reverse)
-        return out
-
-    def vertical(reverse):
-        diag = paths == 8
-
-        def step(prev, c):
-            Lv = _path_step(prev[0], c, p1, p2)
-            if not diag:
-                return (Lv,), Lv
+    def step(prev, xs):
+        c, a = xs if acc is not None else (xs, None)
+        Lv = _path_step(prev[0], c, p1, p2)
+        if diagonals:
             # Downward scans: diagonals come from (x - 1, y - 1) and (x + 1, y - 1); upward scans
             # from the row below, the same shifts.
             La = _path_step(_shift_cols(prev[1], 1), c, p1, p2)
             Lb = _path_step(_shift_cols(prev[2], -1), c, p1, p2)
-            return (Lv, La, Lb), Lv + La + Lb
+            new, out = (Lv, La, Lb), Lv + La + Lb
+        else:
+            new, out = (Lv,), Lv
+        return new, out if a is None else out + a
 
-        init = tuple(jnp.zeros_like(C[0]) for _ in range(3 if diag else 1))
-        _, out = lax.scan(step, init, C, reverse=reverse)
-        return out
+    init = tuple(jnp.zeros_like(C[0]) for _ in range(3 if diagonals else 1))
+    return lax.scan(step, init, C if acc is None else (C, acc), reverse=reverse)[1]
 
-    h = horizontal(False) + horizontal(True)
-    return jnp.swapaxes(h, 0, 1) + vertical(False) + vertical(True)
+
+def _sgm(C, p1, p2, paths):
+    """Sum of the SGM path costs of a disparity-major uint16 volume (H, D, W)."""
+    p1 = jnp.uint16(p1)
+    p2 = jnp.uint16(p2)
+    diag = paths == 8
+    S = _scan_paths(C, None, p1, p2, diag, False)
+    S = _scan_paths(C, S, p1, p2, diag, True)
+    # (W, D, H): the horizontal paths scan over columns. The transposes are fenced: fused into their
+    # neighbours they ran 1.5x slower.
+    Ct = fenced(p2 > 0, lambda C: jnp.transpose(C, (2, 1, 0)), C)
+    h = _scan_paths(Ct, None, p1, p2, False, False)
+    h = _scan_paths(Ct, h, p1, p2, False, True)
+    return fenced(p2 > 0, lambda S, h: S + jnp.transpose(h, (2, 1, 0)), S, h)
+
+
+def sgm_aggregate(C, p1: int, p2: int, paths: int = 8):
+    """Sum of the SGM path costs of a uint16 cost volume `C` (H, W, D); `paths` is 4 or 8.
+
+    (A convenience view of what `disparity` runs on its disparity-major `(H, D, W)` volume.)
+    """
+    return jnp.swapaxes(_sgm(jnp.swapaxes(C, 1, 2), p1, p2, paths), 1, 2)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -265,30 +300,32 @@ def _median3(d):
     return v[4]
 
 
-def _argmin_last(S):
-    """(argmin, min) over the last axis of a uint16 array, first index on ties.
+def _argmin_d(S):
+    """(argmin, min) over the disparity axis of a uint16 volume (H, D, W), first index on ties.
 
-    Packing `cost << 8 | d` into uint32 turns the variadic argmin reduction (slow on XLA's CPU
-    backend) into a plain min, which vectorises.
+    Packing `cost << 16 | d` into uint32 turns the variadic argmin reduction (slow on XLA's CPU
+    backend) into a plain min.
     """
-    D = S.shape[-1]
-    key = (S.astype(jnp.uint32) << 8) | jnp.arange(D, dtype=jnp.uint32)
-    k = jnp.min(key, axis=-1)
-    return (k & 0xFF).astype(jnp.int32), (k >> 8)
+    k = _min_over_d(S, lambda d, s: (s.astype(jnp.uint32) << 16) | d)
+    return (k & 0xFFFF).astype(jnp.int32), (k >> 16)
 
 
-def _select(S, *, subpixel, uniqueness, lr_check, median):
-    """WTA (+ parabola, uniqueness, median, left-right check) on an aggregated cost (H, W, D)."""
-    H, W, D = S.shape
-    d0, c0i = _argmin_last(S)
+def _select(S, p, *, subpixel, uniqueness, lr_check, median):
+    """WTA (+ parabola, uniqueness, median, left-right check) on an aggregated cost (H, D, W).
+
+    `p` is any run-time positive scalar (a fence's predicate).
+    """
+    H, D, W = S.shape
+    # Fenced: XLA would otherwise fuse the argmin's chain of D minima into each of the D slices of
+    # the masked minima below, and repeat it there.
+    d0, c0i = fenced(p > 0, _argmin_d, S)
     c0 = c0i.astype(jnp.float32)
     disp = d0.astype(jnp.float32)
+    top = jnp.iinfo(S.dtype).max
     if subpixel:
-        # neighbours of the minimum by masked min-reductions (gathers are slow on XLA's CPU)
-        k = jnp.arange(D, dtype=jnp.int32)
-        top = jnp.iinfo(S.dtype).max
-        cm = jnp.min(jnp.where(k == (d0 - 1)[..., None], S, top), -1).astype(jnp.float32)
-        cp = jnp.min(jnp.where(k == (d0 + 1)[..., None], S, top), -1).astype(jnp.float32)
+        # neighbours of the minimum by masked minima (gathers are slow on XLA's CPU)
+        cm = _min_over_d(S, lambda d, s: jnp.where(d0 - 1 == d, s, top)).astype(jnp.float32)
+        cp = _min_over_d(S, lambda d, s: jnp.where(d0 + 1 == d, s, top)).astype(jnp.float32)
         den = cm - 2 * c0 + cp
         inner = (d0 > 0) & (d0 < D - 1) & (den > 0)
         off = jnp.where(inner, (cm - cp) / (2 * jnp.where(inner, den, 1.0)), 0.0)
@@ -296,18 +333,15 @@ def _select(S, *, subpixel, uniqueness, lr_check, median):
     valid = (jnp.arange(W)[None, :] >= d0) & (c0 < _BIG)
     if uniqueness > 0:
         # OpenCV's uniquenessRatio: the best must beat every disparity beyond +-1 by this margin.
-        k = jnp.arange(D)
-        far = jnp.abs(k[None, None, :] - d0[..., None]) > 1
-        second = jnp.min(jnp.where(far, S, jnp.iinfo(S.dtype).max), axis=-1).astype(jnp.float32)
-        valid = valid & (second * (1 - uniqueness) > c0)
+        second = _min_over_d(S, lambda d, s: jnp.where(jnp.abs(d - d0) > 1, s, top))
+        valid = valid & (second.astype(jnp.float32) * (1 - uniqueness) > c0)
     if median:
         disp = _median3(disp)
     if lr_check is not None:
-        # Right view's disparities from the same volume: C_R[y, xr, d] = C[y, xr + d, d].
-        top = jnp.iinfo(S.dtype).max
-        Sp = jnp.concatenate([S, jnp.full((H, D, D), top, S.dtype)], axis=1)
-        SR = jnp.stack([Sp[:, d:d + W, d] for d in range(D)], -1)
-        dR = _argmin_last(SR)[0].astype(jnp.float32)
+        # Right view's disparities from the same volume: C_R[y, d, xr] = C[y, d, xr + d].
+        SR = jnp.stack([jnp.concatenate([S[:, d, d:], jnp.full((H, d), top, S.dtype)], axis=1)
+                        for d in range(D)], axis=1)
+        dR = _argmin_d(SR)[0].astype(jnp.float32)
         xr = jnp.clip(jnp.arange(W)[None, :] - jnp.round(disp).astype(jnp.int32), 0, W - 1)
         dRl = jnp.take_along_axis(dR, xr, axis=1)
         valid = valid & (jnp.abs(dRl - disp) <= lr_check)
@@ -322,20 +356,19 @@ def _disparity(left, right, p1, p2, alpha, lambda_sad, lambda_census, texture, *
                lr_check, uniqueness):
     sgm = method.endswith("-sgm")
     cost = method[:-4] if sgm else method
-    C = cost_volume(left, right, max_disparity, cost, window=window, small_window=small_window,
-                    sad_window=sad_window, alpha=alpha, lambda_sad=lambda_sad,
-                    lambda_census=lambda_census, texture=texture)
-    valid = _valid_x(left.shape[1], max_disparity)[None]
+    D = max_disparity
+    C = _cost(left, right, D, cost, window, small_window, sad_window, alpha, lambda_sad,
+              lambda_census, texture)
+    valid = _valid(left.shape[1], D)[None]
     Cq = jnp.where(valid, jnp.round(C * _SCALE), _BIG).astype(jnp.uint16)
     if sgm:
         # Invalid candidates enter the recursion as a full-scale cost, not _BIG: 8 paths of _BIG
         # would overflow uint16. They are masked out again before the selection.
-        S = sgm_aggregate(jnp.minimum(Cq, _SCALE), jnp.round(p1 * _SCALE), jnp.round(p2 * _SCALE),
-                          paths)
+        S = _sgm(jnp.minimum(Cq, _SCALE), jnp.round(p1 * _SCALE), jnp.round(p2 * _SCALE), paths)
         S = jnp.where(valid, S, jnp.iinfo(jnp.uint16).max)
     else:
         S = Cq
-    return _select(S, subpixel=subpixel, uniqueness=uniqueness, lr_check=lr_check,
+    return _select(S, p2 + 1.0, subpixel=subpixel, uniqueness=uniqueness, lr_check=lr_check,
                    median=median)
 
 
