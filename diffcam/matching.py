@@ -482,10 +482,13 @@ def disparity(
     return out.at[ry0:ry1, rx0:rx1].set(sub[ry0 - cy0:ry1 - cy0, rx0 - cx0:rx1 - cx0])
 
 
-# SGM penalties (P1, P2) on the normalised [0, 1] cost scale, per cost.
+# SGM penalties (P1, P2) on the normalised [0, 1] cost scale, per cost. Chosen on a grid over the three
+# bundled Middlebury scenes (benchmarks/bench_middlebury.py): for Census the bad-pixel rates are lowest,
+# and below SGBM's on every scene, over a broad plateau P1 in [0.3, 0.5], P2 in [0.8, 1.2]; the values
+# are its middle, not its best point on any one scene.
 _DEFAULT_PENALTIES = {
     "sad": (0.02, 0.12),
-    "census": (0.15, 1.5),
-    "census-mean": (0.15, 1.5),
-    "sad-census": (0.04, 0.3),
+    "census": (0.4, 1.0),
+    "census-mean": (0.4, 1.0),
+    "sad-census": (0.6, 1.5),
 }
