@@ -4,7 +4,11 @@ Protocol of OpenCV's stereo regression test (bad = |d - gt| > 1, 10 px border ig
 bad) over the data's 'nonocc' and 'all' masks. SGBM uses the settings of data/README.md. Times are
 medians over repeats of warm calls, all measured in this run.
 
-    python benchmarks/bench_middlebury.py [--repeats 5] [--methods census-sgm,sad,...] [--roi 160]
+    python benchmarks/bench_middlebury.py [--repeats 5] [--methods census-sgm,sad,...] [--roi-only]
+
+A second table times `roi=(x, y, size)` (seed S1's region of interest) on teddy against the full frame,
+and gives the share of the region's pixels (5 px in from its border) whose disparity equals the
+full computation's (to 0.01 px).
 """
 
 import argparse
@@ -39,8 +43,40 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--methods", default=",".join(METHODS))
+    ap.add_argument("--roi-only", action="store_true", help="only the region-of-interest table")
     args = ap.parse_args()
     methods = args.methods.split(",")
+    if not args.roi_only:
+        scenes(methods, args.repeats)
+    roi_table(args.repeats)
+
+
+def roi_table(repeats, scene="teddy", sizes=(40, 80, 160)):
+    l, r, _, _, D, _ = SCENES[scene]
+    L = cv2.imread(str(DATA / scene / l), cv2.IMREAD_GRAYSCALE)
+    R = cv2.imread(str(DATA / scene / r), cv2.IMREAD_GRAYSCALE)
+    H, W = L.shape
+    x, y = W // 2, H // 2
+    print(f"\nroi on {scene} ({W}x{H}, {D} disparities), centred at ({x}, {y})")
+    print(f"{'method':12s} {'size':>6s} {'area %':>7s} {'ms':>8s} {'x full':>7s} {'equal %':>8s}")
+    for m in ("census", "census-sgm"):
+        full_run = lambda m=m: np.asarray(disparity(L, R, max_disparity=D, method=m))
+        t_full = median_time(full_run, repeats)
+        full = full_run()
+        print(f"{m:12s} {'full':>6s} {100.0:7.1f} {1e3 * t_full:8.1f} {1.0:7.2f} {'':>8s}")
+        for size in sizes:
+            run = lambda m=m, size=size: np.asarray(disparity(L, R, max_disparity=D, method=m,
+                                                              roi=(x, y, size)))
+            t = median_time(run, repeats)
+            d = run()
+            h = size // 2 - 5
+            a, b = d[y - h:y + h, x - h:x + h], full[y - h:y + h, x - h:x + h]
+            same = np.mean((np.abs(a - b) <= 0.01) | (np.isnan(a) & np.isnan(b)))
+            print(f"{m:12s} {size:6d} {100 * size * size / (H * W):7.1f} {1e3 * t:8.1f} "
+                  f"{t_full / t:7.2f} {100 * same:8.2f}", flush=True)
+
+
+def scenes(methods, repeats):
     print(f"{'scene':8s} {'method':16s} {'nonocc%':>8s} {'all%':>8s} {'ms':>8s} {'x SGBM':>7s}")
     for name, (l, r, g, scale, D, bs) in SCENES.items():
         L = cv2.imread(str(DATA / name / l), cv2.IMREAD_GRAYSCALE)
@@ -56,11 +92,11 @@ def main():
             ("cv2.StereoSGBM", lambda: sgbm.compute(L, R).astype(np.float32) / 16),
             ("cv2.StereoBM", lambda: bm.compute(L, R).astype(np.float32) / 16),
         ):
-            t = median_time(run, args.repeats)
+            t = median_time(run, repeats)
             rows.append((label, run(), t))
         for m in methods:
             run = lambda m=m: np.asarray(disparity(L, R, max_disparity=D, method=m))
-            rows.append((m, run(), median_time(run, args.repeats)))
+            rows.append((m, run(), median_time(run, repeats)))
         t_sgbm = rows[0][2]
         for label, d, t in rows:
             d = np.where(d < 0, np.nan, d)
