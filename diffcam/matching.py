@@ -96,9 +96,9 @@ def _min_over_d(S, fn=lambda d, s: s):
     return functools.reduce(jnp.minimum, [fn(d, take(d)) for d in range(S.shape[-2])])
 
 
-def _valid(W, D):
-    """(D, W): candidate `x - d` inside the right image."""
-    return jnp.arange(W)[None, :] >= jnp.arange(D)[:, None]
+def _valid(W, D, x0=0):
+    """(D, W): candidate `x - d` inside the right image, for columns `x = x0 .. x0 + W - 1`."""
+    return jnp.arange(W)[None, :] + x0 >= jnp.arange(D)[:, None]
 
 
 def _census_bits(img, ref, r_y, r_x):
@@ -310,10 +310,10 @@ def _argmin_d(S):
     return (k & 0xFFFF).astype(jnp.int32), (k >> 16)
 
 
-def _select(S, p, *, subpixel, uniqueness, lr_check, median):
+def _select(S, p, x0, *, subpixel, uniqueness, lr_check, median):
     """WTA (+ parabola, uniqueness, median, left-right check) on an aggregated cost (H, D, W).
 
-    `p` is any run-time positive scalar (a fence's predicate).
+    `p` is any run-time positive scalar (a fence's predicate); `x0` the image column of S's first.
     """
     H, D, W = S.shape
     # Fenced: XLA would otherwise fuse the argmin's chain of D minima into each of the D slices of
@@ -330,7 +330,7 @@ def _select(S, p, *, subpixel, uniqueness, lr_check, median):
         inner = (d0 > 0) & (d0 < D - 1) & (den > 0)
         off = jnp.where(inner, (cm - cp) / (2 * jnp.where(inner, den, 1.0)), 0.0)
         disp = disp + jnp.clip(off, -0.5, 0.5)
-    valid = (jnp.arange(W)[None, :] >= d0) & (c0 < _BIG)
+    valid = (jnp.arange(W)[None, :] + x0 >= d0) & (c0 < _BIG)
     if uniqueness > 0:
         # OpenCV's uniquenessRatio: the best must beat every disparity beyond +-1 by this margin.
         second = _min_over_d(S, lambda d, s: jnp.where(jnp.abs(d - d0) > 1, s, top))
@@ -351,7 +351,7 @@ def _select(S, p, *, subpixel, uniqueness, lr_check, median):
 @functools.partial(jax.jit, static_argnames=(
     "max_disparity", "method", "window", "small_window", "sad_window", "paths", "subpixel",
     "median", "lr_check", "uniqueness"))
-def _disparity(left, right, p1, p2, alpha, lambda_sad, lambda_census, texture, *,
+def _disparity(left, right, x0, p1, p2, alpha, lambda_sad, lambda_census, texture, *,
                max_disparity, method, window, small_window, sad_window, paths, subpixel, median,
                lr_check, uniqueness):
     sgm = method.endswith("-sgm")
@@ -359,7 +359,7 @@ def _disparity(left, right, p1, p2, alpha, lambda_sad, lambda_census, texture, *
     D = max_disparity
     C = _cost(left, right, D, cost, window, small_window, sad_window, alpha, lambda_sad,
               lambda_census, texture)
-    valid = _valid(left.shape[1], D)[None]
+    valid = _valid(left.shape[1], D, x0)[None]
     Cq = jnp.where(valid, jnp.round(C * _SCALE), _BIG).astype(jnp.uint16)
     if sgm:
         # Invalid candidates enter the recursion as a full-scale cost, not _BIG: 8 paths of _BIG
@@ -368,7 +368,7 @@ def _disparity(left, right, p1, p2, alpha, lambda_sad, lambda_census, texture, *
         S = jnp.where(valid, S, jnp.iinfo(jnp.uint16).max)
     else:
         S = Cq
-    return _select(S, p2 + 1.0, subpixel=subpixel, uniqueness=uniqueness, lr_check=lr_check,
+    return _select(S, p2 + 1.0, x0, subpixel=subpixel, uniqueness=uniqueness, lr_check=lr_check,
                    median=median)
 
 
@@ -419,7 +419,9 @@ def disparity(
       Census with adaptive window), `"sad-census"` (S4's fusion)), with winner-take-all, or the same
       with `"-sgm"` for semi-global aggregation.
     - `roi`: `(x, y, size)`: compute only the `size x size` square centred on pixel `(x, y)`; the
-      rest of the map is NaN.
+      rest of the map is NaN. The crop has the same shape wherever the target is (one compilation
+      per size); its disparities equal the full map's except on the image's outermost row and
+      column (the median filter's edge) and, with SGM, near the crop's border (truncated paths).
     - `window`: Census window (rows, cols); `small_window`, `texture`: the adaptive window of
       `"census-mean"`; `sad_window`: SAD window side; `alpha`, `lambda_sad`, `lambda_census`: the
       fusion weight and normalisations of `"sad-census"`.
@@ -461,7 +463,7 @@ def disparity(
             texture)
     scal = tuple(jnp.float32(s) for s in scal)
     if roi is None:
-        return _disparity(L, R, *scal, max_disparity=D, **kw)
+        return _disparity(L, R, jnp.int32(0), *scal, max_disparity=D, **kw)
     x, y, size = (int(v) for v in roi)
     if size <= 0 or not (0 <= x < W and 0 <= y < H):
         raise ValueError(f"roi=(x, y, size) must have its centre inside the image and size > 0, "
@@ -469,17 +471,22 @@ def disparity(
     # Margin: the windows, plus context for the SGM paths (their influence decays over a few tens
     # of pixels), plus the disparity range to the left, which the right image needs.
     m = max(window) + max(small_window) + sad_window + (32 if method.endswith("-sgm") else 0)
-    x0, x1 = x - size // 2, x - size // 2 + size
-    y0, y1 = y - size // 2, y - size // 2 + size
-    cx0, cx1 = max(0, x0 - m - D), min(W, x1 + m)
-    cy0, cy1 = max(0, y0 - m), min(H, y1 + m)
-    if cx1 - cx0 <= D:
-        cx0 = max(0, cx1 - D - 1)
-    sub = _disparity(L[cy0:cy1, cx0:cx1], R[cy0:cy1, cx0:cx1], *scal, max_disparity=D, **kw)
-    out = jnp.full((H, W), jnp.nan, jnp.float32)
-    rx0, ry0 = max(0, x0), max(0, y0)
-    rx1, ry1 = min(W, x1), min(H, y1)
-    return out.at[ry0:ry1, rx0:rx1].set(sub[ry0 - cy0:ry1 - cy0, rx0 - cx0:rx1 - cx0])
+    x0, y0 = x - size // 2, y - size // 2  # the region's first column and row
+    # The crop always has the same shape (one compilation however close the target comes to the
+    # image border): the images are edge-padded, and the validity of each candidate disparity is
+    # judged in image columns (`x0` of the crop's first column), as in the full computation.
+    cx0, cy0 = x0 - m - D, y0 - m
+    cw, ch = size + 2 * m + D, size + 2 * m
+    pad = ((size + m, size + m), (size + m + D, size + m))
+    Lp, Rp = jnp.pad(L, pad, mode="edge"), jnp.pad(R, pad, mode="edge")
+    # run-time offsets (dynamic slices): a new position compiles nothing
+    at = (jnp.int32(cy0 + pad[0][0]), jnp.int32(cx0 + pad[1][0]))
+    sub = _disparity(lax.dynamic_slice(Lp, at, (ch, cw)), lax.dynamic_slice(Rp, at, (ch, cw)),
+                     jnp.int32(cx0), *scal, max_disparity=D, **kw)
+    region = sub[m:m + size, m + D:m + D + size]
+    canvas = jnp.full((H + 2 * size, W + 2 * size), jnp.nan, jnp.float32)
+    canvas = lax.dynamic_update_slice(canvas, region, (jnp.int32(y0 + size), jnp.int32(x0 + size)))
+    return canvas[size:size + H, size:size + W]
 
 
 # SGM penalties (P1, P2) on the normalised [0, 1] cost scale, per cost. Chosen on a grid over the three

@@ -40,14 +40,21 @@ def test_left_right_check_invalidates_occlusions():
     assert np.isfinite(d[INTERIOR][:5]).mean() > 0.9
 
 
-def test_roi_matches_full_computation():
+@pytest.mark.parametrize("x,y", [(44, 20), (2, 3), (W - 1, H - 2)])
+def test_roi_matches_full_computation(x, y):
+    # Inside the image and at its corners (where the region is clipped and the crop edge-padded to
+    # its fixed shape): the region's disparities are the full computation's, NaN elsewhere.
     left, right = pair(2)
     full = np.asarray(disparity(left, right, max_disparity=D, method="census"))
-    roi = np.asarray(disparity(left, right, max_disparity=D, method="census", roi=(44, 20, 12)))
+    roi = np.asarray(disparity(left, right, max_disparity=D, method="census", roi=(x, y, 12)))
     inside = np.zeros((H, W), bool)
-    inside[14:26, 38:50] = True
-    np.testing.assert_array_equal(roi[inside], full[inside])
+    inside[max(0, y - 6):y + 6, max(0, x - 6):x + 6] = True
     assert np.all(np.isnan(roi[~inside]))
+    # Off the image's outermost rows and columns, where the 3x3 median of the full map replicates
+    # its edge but the padded crop's has computed neighbours.
+    inside[[0, -1], :] = False
+    inside[:, [0, -1]] = False
+    np.testing.assert_array_equal(roi[inside], full[inside])
 
 
 def test_bad_input():
