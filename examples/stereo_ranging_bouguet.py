@@ -7,6 +7,11 @@ distance to the board centre twice: from the triangulated corners, and from the 
 `diffcam.disparity` in a square region around the target (seed S1's ROI mode), with its sigma from
 the disparity uncertainty and the calibration's published uncertainty (Bouguet's +- are ~3 sigma).
 
+The chessboard is a periodic texture: a matcher can lock onto the neighbouring period (one square,
+~30-40 px of disparity here). Each pair's dense range is therefore checked against the corners' and
+flagged (`dense_agrees`) when they differ by more than 5 %; with the defaults (census-sgm, ROI 64,
+192 disparities) 11 of the 13 pairs agree (pairs 03 and 13 lock onto the wrong period).
+
     python examples/stereo_ranging_bouguet.py --out results/ [--pairs 01,02] [--roi 160]
 """
 
@@ -108,13 +113,16 @@ def main():
             "square_mm_mean": float(np.mean(np.linalg.norm(np.diff(X.reshape(6, 9, 3), axis=1),
                                                             axis=-1))),
             "rectified_row_error_px": y_spread, "match_seconds": t_match,
+            "dense_agrees": bool(abs(z_dense - centre[2]) <= 0.05 * centre[2]),
         })
         vis = np.nan_to_num(disp, nan=0.0) * (255.0 / args.max_disparity)
         cv2.imwrite(str(out / f"disparity_{pair}.png"), vis.astype(np.uint8))
         r = results[-1]
         print(f"pair {pair}: z = {r['z_triangulated_mm']:.1f} mm (corners), "
               f"{z_dense:.1f} +- {z_sigma:.1f} mm (ROI disparity {d_med:.2f} px, "
-              f"{1e3 * t_match:.0f} ms); square {r['square_mm_mean']:.2f} mm", flush=True)
+              f"{1e3 * t_match:.0f} ms); square {r['square_mm_mean']:.2f} mm"
+              + ("" if r["dense_agrees"] else "  <- dense range disagrees (periodic board)"),
+              flush=True)
     summary = {"focal_px": float(f), "baseline_mm": float(B), "P1": P1.tolist(), "P2": P2.tolist(),
                "Q": np.asarray(Q).tolist(), "pairs": results}
     (out / "ranging.json").write_text(json.dumps(summary, indent=1))
