@@ -161,7 +161,20 @@ def _blocks(fn, loss, shared, views, data, weights, scale):
                    compiler_options={"xla_llvm_disable_expensive_passes": True,
                                      "xla_cpu_use_fusion_emitters": False})
 def _evaluate(fn, loss, shared, views, data, weights, scale):
-    return _blocks(fn, loss, shared, views, data, weights, scale)
+    # Packed into one array: one device-to-host transfer per iteration instead of six (each costs
+    # ~20 us of synchronisation, a tenth of an iteration at 15 views). The residuals stay on the
+    # device until the caller wants them.
+    cost, U, V, W, ga, gb, e = _blocks(fn, loss, shared, views, data, weights, scale)
+    packed = jnp.concatenate([cost[None], U.ravel(), V.ravel(), W.ravel(), ga, gb.ravel()])
+    return packed, e
+
+
+def _unpack(packed, n, nv, p):
+    """Host-side views of `_evaluate`'s packed blocks: cost, U, V, W, ga, gb."""
+    sizes = np.cumsum([1, n * n, nv * p * p, nv * n * p, n])
+    c, U, V, W, ga, gb = np.split(np.asarray(packed), sizes)
+    return (float(c[0]), U.reshape(n, n), V.reshape(nv, p, p), W.reshape(nv, n, p), ga,
+            gb.reshape(nv, p))
 
 
 def _masked(U, W, ga, mask):
@@ -224,11 +237,14 @@ def _lm(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xtol, f
     The price is one dispatch of the compiled kernel per iteration (about 1 ms at 15 views on a loaded
     2-core machine), which a `while_loop` would not pay.
     """
-    ev = lambda a, b: [np.asarray(x) for x in _evaluate(fn, loss, a, b, data, weights, scale)]
     a, b = np.asarray(shared0, np.float64), np.asarray(views0, np.float64)
+
+    def ev(a, b):
+        packed, e = _evaluate(fn, loss, a, b, data, weights, scale)
+        return (*_unpack(packed, a.shape[0], *b.shape), e)
+
     mask = np.asarray(mask, np.float64)
     cost, U, V, W, ga, gb, e = ev(a, b)
-    cost = float(cost)
     cost0, lam, nu, it, stop = cost, float(lam0), 2.0, 0, RUNNING
     if not (np.isfinite(cost) and np.all(np.isfinite(U)) and np.all(np.isfinite(V))
             and np.all(np.isfinite(W))):
@@ -250,7 +266,6 @@ def _lm(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xtol, f
         if ok:
             a1, b1 = a + ha, b + hb
             cost1, U1, V1, W1, ga1, gb1, e1 = ev(a1, b1)
-            cost1 = float(cost1)
             ok = (np.isfinite(cost1) and np.all(np.isfinite(U1)) and np.all(np.isfinite(W1))
                   and np.all(np.isfinite(V1)))
         accept = ok and cost1 < cost
@@ -279,7 +294,7 @@ def _lm(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xtol, f
             stop = MAX_ITER
     return LMSolution(shared=a, views=b, cost=np.asarray(cost), initial_cost=np.asarray(cost0),
                       iterations=np.asarray(it), stop=np.asarray(stop), lam=np.asarray(lam), U=U,
-                      V=V, W=W, g_shared=ga, g_views=gb, residuals=e)
+                      V=V, W=W, g_shared=ga, g_views=gb, residuals=np.asarray(e))
 
 
 def structured_lm(
