@@ -63,7 +63,9 @@ def main():
     if not args.float32:
         jax.config.update("jax_enable_x64", True)
     dtype = jnp.float32 if args.float32 else jnp.float64
-    atol = min(args.tol, 1e-5 if args.float32 else 1e-9)
+    # The solver's own tolerance: a tenth of the success threshold (float64), so that every success
+    # has a margin; float32 cannot resolve much below 1e-5 m on a 0.5 m arm.
+    atol = args.tol / 10 if not args.float32 else min(args.tol, 1e-5)
 
     lim = CCLimits(0.1, 0.3, 2.0)
     rows = []
