@@ -33,8 +33,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from diffcam.camera import Camera
+from diffcam.distortion import OpenCVDistortion
 from diffcam.kinematics.constant_curvature import cc_rotation_position
-from diffcam.projection import project_points
+from diffcam.pinhole import Intrinsics
 from diffcam.rotation import inverse, pose_matrix, rvec_from_matrix
 
 from .lm import dense_lm
@@ -93,14 +95,21 @@ def _view_poses(theta, q_cmd):
 
 
 def predict_pixels(theta, q_cmd, board_points):
-    """Pixels `(M, N, 2)` of the `(N, 3)` board corners at the `(M, 3)` commanded configurations."""
+    """Pixels `(M, N, 2)` of the `(N, 3)` board corners at the `(M, 3)` commanded configurations
+    (NaN for a corner behind the camera).
+
+    The camera model itself (`diffcam.Camera`) rather than the validating front door
+    `project_points`: inside the solver's `jacfwd` over 21 parameters the front door's checks and
+    fences only add compile time (they made the fit's first call ~2x slower).
+    """
     theta = jnp.asarray(theta)
     T = _view_poses(theta, jnp.asarray(q_cmd))
-    K = _K(theta)
-    D = jnp.concatenate([theta[4:6], jnp.zeros(3, theta.dtype)])
-    X = jnp.asarray(board_points)
-    proj = lambda Ti: project_points(X, rvec_from_matrix(Ti[:3, :3]), Ti[:3, 3], K, D)
-    return jax.vmap(proj)(T)
+    z = jnp.zeros((), theta.dtype)
+    cam = Camera(Intrinsics(fx=theta[0], fy=theta[1], cx=theta[2], cy=theta[3], skew=z),
+                 OpenCVDistortion.from_coeffs(jnp.concatenate([theta[4:6], jnp.zeros(3, theta.dtype)])))
+    X = jnp.asarray(board_points, theta.dtype)
+    P = jnp.einsum("mij,nj->mni", T[:, :3, :3], X) + T[:, None, :3, 3]
+    return cam.project(P)[0]
 
 
 @jax.jit
