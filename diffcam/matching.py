@@ -216,11 +216,11 @@ def cost_volume(left, right, max_disparity: int, method: str = "census", *, wind
 # semi-global aggregation
 
 
-def _path_step(prev, c, p1, p2):
+def _path_step(prev, c, p1, p2, live):
     """One SGM recursion step for a slab of pixels: prev, c (D, N) uint16 -> L (D, N)."""
     # The minimum over disparities behind a fence: XLA would otherwise fuse its chain of D minima
     # into each of the D outputs (D^2 work).
-    m = fenced(p2 > 0, _min_over_d, prev)[None]
+    m = fenced(live, _min_over_d, prev)[None]
     big = jnp.full_like(prev[:1], _BIG)
     up = jnp.concatenate([prev[1:], big], axis=0)  # L(d + 1)
     dn = jnp.concatenate([big, prev[:-1]], axis=0)  # L(d - 1)
@@ -236,18 +236,18 @@ def _shift_cols(a, s):
     return jnp.concatenate([a[:, 1:], z], axis=1)  # from x + 1
 
 
-def _scan_paths(C, acc, p1, p2, diagonals, reverse):
+def _scan_paths(C, acc, p1, p2, live, diagonals, reverse):
     """Path costs along the leading axis of C (N, D, M) (both diagonals too if asked), summed and
     added to `acc` (same shape, or None) inside the scan: no separate pass over the volume."""
 
     def step(prev, xs):
         c, a = xs if acc is not None else (xs, None)
-        Lv = _path_step(prev[0], c, p1, p2)
+        Lv = _path_step(prev[0], c, p1, p2, live)
         if diagonals:
             # Downward scans: diagonals come from (x - 1, y - 1) and (x + 1, y - 1); upward scans
             # from the row below, the same shifts.
-            La = _path_step(_shift_cols(prev[1], 1), c, p1, p2)
-            Lb = _path_step(_shift_cols(prev[2], -1), c, p1, p2)
+            La = _path_step(_shift_cols(prev[1], 1), c, p1, p2, live)
+            Lb = _path_step(_shift_cols(prev[2], -1), c, p1, p2, live)
             new, out = (Lv, La, Lb), Lv + La + Lb
         else:
             new, out = (Lv,), Lv
@@ -257,19 +257,19 @@ def _scan_paths(C, acc, p1, p2, diagonals, reverse):
     return lax.scan(step, init, C if acc is None else (C, acc), reverse=reverse)[1]
 
 
-def _sgm(C, p1, p2, paths):
+def _sgm(C, p1, p2, paths, live):
     """Sum of the SGM path costs of a disparity-major uint16 volume (H, D, W)."""
     p1 = jnp.uint16(p1)
     p2 = jnp.uint16(p2)
     diag = paths == 8
-    S = _scan_paths(C, None, p1, p2, diag, False)
-    S = _scan_paths(C, S, p1, p2, diag, True)
+    S = _scan_paths(C, None, p1, p2, live, diag, False)
+    S = _scan_paths(C, S, p1, p2, live, diag, True)
     # (W, D, H): the horizontal paths scan over columns. The transposes are fenced: fused into their
     # neighbours they ran 1.5x slower.
-    Ct = fenced(p2 > 0, lambda C: jnp.transpose(C, (2, 1, 0)), C)
-    h = _scan_paths(Ct, None, p1, p2, False, False)
-    h = _scan_paths(Ct, h, p1, p2, False, True)
-    return fenced(p2 > 0, lambda S, h: S + jnp.transpose(h, (2, 1, 0)), S, h)
+    Ct = fenced(live, lambda C: jnp.transpose(C, (2, 1, 0)), C)
+    h = _scan_paths(Ct, None, p1, p2, live, False, False)
+    h = _scan_paths(Ct, h, p1, p2, live, False, True)
+    return fenced(live, lambda S, h: S + jnp.transpose(h, (2, 1, 0)), S, h)
 
 
 def sgm_aggregate(C, p1: int, p2: int, paths: int = 8):
@@ -277,7 +277,8 @@ def sgm_aggregate(C, p1: int, p2: int, paths: int = 8):
 
     (A convenience view of what `disparity` runs on its disparity-major `(H, D, W)` volume.)
     """
-    return jnp.swapaxes(_sgm(jnp.swapaxes(C, 1, 2), p1, p2, paths), 1, 2)
+    live = jnp.isfinite(jnp.asarray(p2, jnp.float32))
+    return jnp.swapaxes(_sgm(jnp.swapaxes(C, 1, 2), p1, p2, paths, live), 1, 2)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -310,15 +311,16 @@ def _argmin_d(S):
     return (k & 0xFFFF).astype(jnp.int32), (k >> 16)
 
 
-def _select(S, p, x0, *, subpixel, uniqueness, lr_check, median):
+def _select(S, live, x0, *, subpixel, uniqueness, lr_check, median, invalid):
     """WTA (+ parabola, uniqueness, median, left-right check) on an aggregated cost (H, D, W).
 
-    `p` is any run-time positive scalar (a fence's predicate); `x0` the image column of S's first.
+    `live` is a run-time True (a fence's predicate); `x0` the image column of S's first; costs
+    `>= invalid` mark candidates outside the right image.
     """
     H, D, W = S.shape
     # Fenced: XLA would otherwise fuse the argmin's chain of D minima into each of the D slices of
     # the masked minima below, and repeat it there.
-    d0, c0i = fenced(p > 0, _argmin_d, S)
+    d0, c0i = fenced(live, _argmin_d, S)
     c0 = c0i.astype(jnp.float32)
     disp = d0.astype(jnp.float32)
     top = jnp.iinfo(S.dtype).max
@@ -327,10 +329,11 @@ def _select(S, p, x0, *, subpixel, uniqueness, lr_check, median):
         cm = _min_over_d(S, lambda d, s: jnp.where(d0 - 1 == d, s, top)).astype(jnp.float32)
         cp = _min_over_d(S, lambda d, s: jnp.where(d0 + 1 == d, s, top)).astype(jnp.float32)
         den = cm - 2 * c0 + cp
-        inner = (d0 > 0) & (d0 < D - 1) & (den > 0)
+        # no parabola through a candidate outside the right image
+        inner = (d0 > 0) & (d0 < D - 1) & (den > 0) & (cm < invalid) & (cp < invalid)
         off = jnp.where(inner, (cm - cp) / (2 * jnp.where(inner, den, 1.0)), 0.0)
         disp = disp + jnp.clip(off, -0.5, 0.5)
-    valid = (jnp.arange(W)[None, :] + x0 >= d0) & (c0 < _BIG)
+    valid = (jnp.arange(W)[None, :] + x0 >= d0) & (c0 < invalid)
     if uniqueness > 0:
         # OpenCV's uniquenessRatio: the best must beat every disparity beyond +-1 by this margin.
         second = _min_over_d(S, lambda d, s: jnp.where(jnp.abs(d - d0) > 1, s, top))
@@ -357,6 +360,10 @@ def _disparity(left, right, x0, p1, p2, alpha, lambda_sad, lambda_census, textur
     sgm = method.endswith("-sgm")
     cost = method[:-4] if sgm else method
     D = max_disparity
+    # True at run time (the penalties are checked finite), and not a constant: the predicate of the
+    # fusion fences below, which a constant would let XLA fold away.
+    live = jnp.isfinite(p2)
+    top = jnp.iinfo(jnp.uint16).max  # invalid candidates after SGM (a sum of paths can pass _BIG)
     C = _cost(left, right, D, cost, window, small_window, sad_window, alpha, lambda_sad,
               lambda_census, texture)
     valid = _valid(left.shape[1], D, x0)[None]
@@ -364,11 +371,13 @@ def _disparity(left, right, x0, p1, p2, alpha, lambda_sad, lambda_census, textur
     if sgm:
         # Invalid candidates enter the recursion as a full-scale cost, not _BIG: 8 paths of _BIG
         # would overflow uint16. They are masked out again before the selection.
-        S = _sgm(jnp.minimum(Cq, _SCALE), jnp.round(p1 * _SCALE), jnp.round(p2 * _SCALE), paths)
-        S = jnp.where(valid, S, jnp.iinfo(jnp.uint16).max)
+        S = _sgm(jnp.minimum(Cq, _SCALE), jnp.round(p1 * _SCALE), jnp.round(p2 * _SCALE), paths,
+                 live)
+        S = jnp.where(valid, S, top)
     else:
         S = Cq
-    return _select(S, p2 + 1.0, x0, subpixel=subpixel, uniqueness=uniqueness, lr_check=lr_check,
+    return _select(S, live, x0, invalid=top if sgm else _BIG, subpixel=subpixel,
+                   uniqueness=uniqueness, lr_check=lr_check,
                    median=median)
 
 
@@ -462,6 +471,10 @@ def disparity(
     scal = (dp1 if p1 is None else p1, dp2 if p2 is None else p2, alpha, lambda_sad, lambda_census,
             texture)
     scal = tuple(jnp.float32(s) for s in scal)
+    for v, name in ((scal[0], "p1"), (scal[1], "p2")):
+        # <= 7: eight paths of (1 + P2) on the 0..1023 scale must stay below uint16's top value
+        if not (np.isfinite(float(v)) and 0 <= float(v) <= 7):
+            raise ValueError(f"{name} must be a finite penalty in [0, 7], got {float(v)}")
     if roi is None:
         return _disparity(L, R, jnp.int32(0), *scal, max_disparity=D, **kw)
     x, y, size = (int(v) for v in roi)

@@ -30,6 +30,15 @@ def test_constant_disparity_recovered(method):
     assert np.mean(np.abs(inner - TRUE_D) <= 0.5) > 0.97
 
 
+def test_sgm_without_penalties_is_winner_take_all():
+    # With P1 = P2 = 0 every path cost is the matching cost itself (L_r = C), so SGM's sum is 8 C and
+    # its disparities are the plain Census ones, sub-pixel offsets included.
+    left, right = pair(3)
+    wta = np.asarray(disparity(left, right, max_disparity=D, method="census"))
+    sgm = np.asarray(disparity(left, right, max_disparity=D, method="census-sgm", p1=0.0, p2=0.0))
+    np.testing.assert_allclose(sgm, wta, rtol=0, atol=1e-6)
+
+
 def test_left_right_check_invalidates_occlusions():
     left, right = pair(1)
     # paint an object into the left view only: it has no match in the right view
@@ -68,6 +77,8 @@ def test_bad_input():
             disparity(left, right, max_disparity=bad)
     with pytest.raises(ValueError, match="method"):
         disparity(left, right, max_disparity=D, method="bm")
+    with pytest.raises(ValueError, match="p2 must be a finite penalty"):
+        disparity(left, right, max_disparity=D, p2=-1.0)
     with pytest.raises(ValueError, match="roi"):
         disparity(left, right, max_disparity=D, roi=(W + 3, 5, 10))
     with pytest.raises(ValueError, match="NaN"):
