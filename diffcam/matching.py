@@ -61,15 +61,16 @@ _BIG = 1 << 14  # out-of-range candidates: worse than any real cost, and still s
 
 
 def _box_mean(img, r_y, r_x):
-    """Mean over a (2 r_y + 1) x (2 r_x + 1) window of an (H, W) image, edges replicated.
+    """Mean over a (2 r_y + 1) x (2 r_x + 1) window of an (H, W) image or an (H, D, W) volume (over
+    its first and last axes), edges replicated.
 
     Separable sums of shifted slices: for these small windows cheaper than cumulative sums, which
     XLA's CPU backend lowers to a slow scan.
     """
-    H, W = img.shape
-    p = jnp.pad(img, ((r_y, r_y), (r_x, r_x)), mode="edge")
+    H, W = img.shape[0], img.shape[-1]
+    p = jnp.pad(img, ((r_y, r_y),) + ((0, 0),) * (img.ndim - 2) + ((r_x, r_x),), mode="edge")
     s = sum(p[i:i + H] for i in range(2 * r_y + 1))
-    s = sum(s[:, j:j + W] for j in range(2 * r_x + 1))
+    s = sum(s[..., j:j + W] for j in range(2 * r_x + 1))
     return s / ((2 * r_y + 1) * (2 * r_x + 1))
 
 
@@ -173,11 +174,7 @@ def _cost_sad(L, R, D, sad_window):
     r = sad_window // 2
     # the box sum over y and x of |L - R_d|, all disparities at once on the (H, D, W) volume
     ad = jnp.stack([jnp.abs(L - Rd) for Rd in _shifts_right(R, D, 0.0)], axis=1)
-    H, _, W = ad.shape
-    p = jnp.pad(ad, ((r, r), (0, 0), (r, r)), mode="edge")
-    s = sum(p[i:i + H] for i in range(2 * r + 1))
-    s = sum(s[..., j:j + W] for j in range(2 * r + 1))
-    return s / ((2 * r + 1) ** 2 * 255.0)
+    return _box_mean(ad, r, r) / 255.0
 
 
 def _cost(L, R, D, method, window, small_window, sad_window, alpha, lambda_sad, lambda_census,

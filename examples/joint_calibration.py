@@ -81,14 +81,12 @@ def sample_configs(theta, n, X, rng, margin=5.0, alpha_max=1.3):
     for _ in range(50):
         q = np.stack([rng.uniform(0.05, alpha_max, 256), rng.uniform(-np.pi, np.pi, 256),
                       rng.uniform(0.30, 0.48, 256)], axis=1)
-        # Board in front of the camera first (project_points raises for points behind it): the
-        # configurations that do not have it are swapped for a straight arm, which does, and dropped
-        # after projection (a fixed batch shape: one compilation of `_predict`).
+        # The whole board at least 10 cm in front of the camera and inside the image (corners behind
+        # it project to NaN). One batch shape for every round: one compilation of `_predict`.
         T = np.asarray(_view_poses(jnp.asarray(theta), jnp.asarray(q)))
         Z = np.einsum("mj,nj->mn", T[:, 2, :3], X) + T[:, 2, 3:4]
         front = np.all(Z > 0.1, axis=1)
-        q_proj = np.where(front[:, None], q, np.array([0.0, 0.0, 0.4]))
-        uv = np.asarray(_predict(jnp.asarray(theta), jnp.asarray(q_proj), jnp.asarray(X)))
+        uv = np.asarray(_predict(jnp.asarray(theta), jnp.asarray(q), jnp.asarray(X)))
         ok = front & np.all(np.isfinite(uv) & (uv > margin) & (uv < np.array([w, h]) - margin),
                             axis=(1, 2))
         out += list(q[ok])
