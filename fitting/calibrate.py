@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffcam._custom_types import Array, Float
+from diffcam._fusion import fenced
 from diffcam.camera import Camera
 from diffcam.distortion import FisheyeDistortion, NoDistortion, OpenCVDistortion
 from diffcam.pinhole import Intrinsics
@@ -101,63 +102,101 @@ class CameraModel:
         X, uv, tie = data
         return self.project(a, pose, X, tie) - uv
 
-    def linearize(self, a, pose, data):
-        """Residuals `(P, 2)` and their Jacobian `(P, 2, n + 6)` (shared block, then the pose) by the
-        chain rule.
+    def linearize_views(self, a, poses, data):
+        """Residuals `(V, P, 2)` and Jacobian columns `(V, n + 6, 2 P)` of all views by the chain
+        rule, and the per-view factor `Jl (V, 6, 6)` of the pose columns (see `fitting.lm._blocks`).
 
-        Equal to `jax.jacfwd` of `__call__` (the tests check it), but built from small pieces: the
-        rotation's derivative is per view (`rodrigues_with_jacobian`, not per point), the pinhole and
-        the perspective division are differentiated by hand, and only the distortion (elementwise in
-        x, y, so any diffcam model) goes through forward mode, with 2 + nd tangents. A `jacfwd` of the
-        whole projection compiles to a graph several times larger and runs about 5x slower on the
-        CPU.
+        Equal to `jax.jacfwd` of `__call__` (the tests check it), built from small pieces in a
+        structure-of-arrays layout (one `(V, P)` array per quantity):
+
+        - The rotation columns are taken with respect to a left perturbation `R -> exp([w]x) R`,
+          for which `d Xc / d w = -[R X]x` per point; the factor `blockdiag(Jl(rvec), I)`, with the
+          left Jacobian `Jl` of SO(3), maps them to rvec columns on the view's small blocks.
+        - The pinhole and the perspective division are differentiated by hand; only the
+          distortion (elementwise in x, y, so any diffcam model) goes through forward mode, with
+          `2 + nd` tangents.
+        - The camera-frame points and the distortion with its derivatives are materialised behind
+          fences (`diffcam._fusion.fenced`). Without them XLA computes the whole chain again inside
+          each of the ~30 columns it assembles.
         """
         X, uv, tie = data
-        r, t = pose[:3], pose[3:]
-        R, dR = rodrigues_with_jacobian(r)
-        Xc = jnp.einsum("ij,pj->pi", R, X) + t
-        dXc = jnp.einsum("ijk,pj->pik", dR, X)  # (P, 3, 3): d Xc_i / d r_k
-        Z = Xc[:, 2]
-        valid = Z > 0
-        iz = 1.0 / jnp.where(valid, Z, 1.0)
-        x, y = Xc[:, 0] * iz, Xc[:, 1] * iz
-        d = a[5:5 + self.nd]
+        tie = tie[0]
+        nv, P = X.shape[:2]
+        R, Jl = rotation_and_left_jacobian(poses[:, :3])
+        t = poses[:, 3:]
+        live = jnp.all(jnp.isfinite(a))
 
-        def dist(x, y, d):
-            return self.distortion(d).distort_xy(x, y)
+        def frame(R, t, X):  # (6, V, P): R X, then x, y and 1 / Z (NaN behind the camera)
+            Y = jnp.einsum("vij,vpj->ivp", R, X)
+            Z = Y[2] + t[:, 2:3]
+            valid = Z > 0
+            iz = 1.0 / jnp.where(valid, Z, 1.0)
+            return jnp.concatenate([Y, jnp.stack([(Y[0] + t[:, 0:1]) * iz, (Y[1] + t[:, 1:2]) * iz,
+                                                  jnp.where(valid, iz, jnp.nan)])])
 
-        xd, yd = dist(x, y, d)
-        # One batch of forward-mode tangents: d/dx, d/dy (pointwise, so a tangent of ones gives the
-        # diagonal) and d/dd_j.
+        F = fenced(live, frame, R, t, X)
+        Y, x, y, iz = F[:3], F[3], F[4], F[5]
         m = 2 + self.nd
-        E = jnp.eye(m, dtype=x.dtype)
-        ones = jnp.ones_like(x)
-        dxd, dyd = jax.vmap(lambda tx, ty, td: jax.jvp(dist, (x, y, d), (tx * ones, ty * ones,
-                                                                          td))[1])(
-            E[:, 0], E[:, 1], E[:, 2:])  # (m, P) each
+        Em = jnp.eye(m, dtype=x.dtype)
+
+        def distort(x, y, d):  # (2 + 2 m, V, P): xd, yd, then d/dx, d/dy, d/dd_j of each
+            dist = lambda x, y, d: self.distortion(d).distort_xy(x, y)
+            ones = jnp.ones_like(x)
+            (xd, yd), (dxd, dyd) = jax.vmap(
+                lambda tx, ty, td: jax.jvp(dist, (x, y, d), (tx * ones, ty * ones, td)),
+                out_axes=(None, 0))(Em[:, 0], Em[:, 1], Em[:, 2:])
+            return jnp.concatenate([jnp.stack([xd, yd]), dxd, dyd])
+
+        D = fenced(live, distort, x, y, a[5:5 + self.nd])
+        xd, yd, dxd, dyd = D[0], D[1], D[2:2 + m], D[2 + m:]
         fx, a1, s = a[0], a[1], a[4]
         tied = tie > 0
         fy = jnp.where(tied, fx * a1, a1)
-        u = fx * xd + s * yd + a[2]
-        v = fy * yd + a[3]
-        e = jnp.stack([u - uv[:, 0], v - uv[:, 1]], axis=-1)
-        e = jnp.where(valid[:, None], e, jnp.nan)  # behind the camera: the step is rejected
-        z, o = jnp.zeros_like(x), ones
-        Ja_u = jnp.concatenate([jnp.stack([xd, z, o, z, yd], -1), (fx * dxd[2:] + s * dyd[2:]).T],
-                               -1)
-        Ja_v = jnp.concatenate([jnp.stack([jnp.where(tied, a1, 0.0) * yd,
-                                           jnp.where(tied, fx, 1.0) * yd, z, o, z], -1),
-                                (fy * dyd[2:]).T], -1)
-        Ja = jnp.stack([Ja_u, Ja_v], axis=1)  # (P, 2, n)
-        # d(u, v) / d(x, y), then through the perspective division to d / dXc.
+        eu = fx * xd + s * yd + a[2] - uv[..., 0]
+        ev = fy * yd + a[3] - uv[..., 1]
+        z, o = jnp.zeros_like(x), jnp.ones_like(x)
+        Ju = [xd, z, o, z, yd] + [fx * dxd[2 + j] + s * dyd[2 + j] for j in range(self.nd)]
+        Jv = [jnp.where(tied, a1, 0.0) * yd, jnp.where(tied, fx, 1.0) * yd, z, o, z] + [
+            fy * dyd[2 + j] for j in range(self.nd)]
+        # d(u, v) / d(x, y), then through the perspective division to g = d(u, v) / d Xc; the
+        # rotation columns are R X x g, the translation columns g.
         dudx, dudy = fx * dxd[0] + s * dyd[0], fx * dxd[1] + s * dyd[1]
         dvdx, dvdy = fy * dyd[0], fy * dyd[1]
-        dpdx = jnp.stack([jnp.stack([dudx, dudy], -1), jnp.stack([dvdx, dvdy], -1)], 1)  # (P,2,2)
-        dpdX = jnp.concatenate([dpdx * iz[:, None, None],
-                                -(dpdx[..., 0:1] * x[:, None, None] + dpdx[..., 1:2]
-                                  * y[:, None, None]) * iz[:, None, None]], -1)  # (P, 2, 3)
-        # One (P, 2, n + 6) array: the solver's normal-equation product reads it without a copy.
-        return e, jnp.concatenate([Ja, jnp.einsum("pci,pik->pck", dpdX, dXc), dpdX], -1)
+        for J, gx, gy in ((Ju, dudx, dudy), (Jv, dvdx, dvdy)):
+            g = (gx * iz, gy * iz, -(gx * x + gy * y) * iz)
+            J += [Y[1] * g[2] - Y[2] * g[1], Y[2] * g[0] - Y[0] * g[2], Y[0] * g[1] - Y[1] * g[0]]
+            J += list(g)
+        cols = jnp.stack([jnp.concatenate([ju, jv], -1) for ju, jv in zip(Ju, Jv)], 1)
+        T = jnp.zeros((nv, 6, 6), Jl.dtype).at[:, :3, :3].set(Jl).at[:, 3:, 3:].set(jnp.eye(3))
+        return jnp.stack([eu, ev], -1), cols, T
+
+
+def rotation_and_left_jacobian(rvec: Float[Array, "*b 3"]) -> tuple[Array, Array]:
+    """`R(rvec)` and the left Jacobian `Jl(rvec)` of SO(3), both `(*b, 3, 3)`.
+
+    `R = I + a K + b K^2` and `Jl = I + b K + c K^2` with `K = [r]x`, `t = |r|`,
+    `a = sin(t)/t`, `b = (1 - cos t)/t^2`, `c = (t - sin t)/t^3`, so that
+    `R(r + dr) = exp([Jl(r) dr]x) R(r)` to first order. Below `t^2 = 1e-4` the coefficients come
+    from their Taylor series (to `t^6`: error below 1e-16), and the exact branch never sees t = 0.
+    """
+    t2 = jnp.sum(rvec * rvec, -1)
+    small = t2 < 1e-4
+    t2s = jnp.where(small, 1.0, t2)
+    t = jnp.sqrt(t2s)
+    sn, cs = jnp.sin(t), jnp.cos(t)
+    a = jnp.where(small, 1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0)), sn / t)
+    b = jnp.where(small, 0.5 - t2 / 24.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0)), (1.0 - cs) / t2s)
+    c = jnp.where(small, 1.0 / 6.0 - t2 / 120.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0)),
+                  (1.0 - sn / t) / t2s)
+    r0, r1, r2 = rvec[..., 0], rvec[..., 1], rvec[..., 2]
+    z = jnp.zeros_like(t2)
+    K = jnp.stack([jnp.stack([z, -r2, r1], -1), jnp.stack([r2, z, -r0], -1),
+                   jnp.stack([-r1, r0, z], -1)], -2)
+    K2 = rvec[..., :, None] * rvec[..., None, :] - t2[..., None, None] * jnp.eye(3)
+    eye = jnp.eye(3, dtype=rvec.dtype)
+    R = eye + a[..., None, None] * K + b[..., None, None] * K2
+    Jl = eye + b[..., None, None] * K + c[..., None, None] * K2
+    return R, Jl
 
 
 def rotate(rvec: Float[Array, "3"], X: Float[Array, "N 3"]) -> Float[Array, "N 3"]:
@@ -176,44 +215,6 @@ def rotate(rvec: Float[Array, "3"], X: Float[Array, "N 3"]) -> Float[Array, "N 3
     b = jnp.where(small, 0.5 - t2 / 24.0, (1.0 - jnp.cos(t)) / t2s)
     c = jnp.cross(rvec, X)
     return X + a * c + b * jnp.cross(rvec, c)
-
-
-def rodrigues_with_jacobian(rvec: Float[Array, "3"]) -> tuple[Array, Array]:
-    """`R(rvec)` (3 x 3) and `dR[i, j, k] = d R_ij / d rvec_k` (3 x 3 x 3), written out.
-
-    `R = I + a [r]x + b [r]x^2` with `a = sin(t)/t`, `b = (1 - cos t)/t^2` (`t = |r|`) and
-    `[r]x^2 = r r^T - t^2 I`; the derivative uses `da/dt^2 = (cos t - a) / (2 t^2)` and
-    `db/dt^2 = (a/2 - b) / t^2`, which cancel catastrophically for small t: below `t^2 = 1e-4` all four
-    come from their Taylor series (to `t^6`, so that the error stays below 1e-16). Written as scalar
-    expressions rather than a `jacfwd`, it compiles to a couple of fused kernels instead of about
-    twenty.
-    """
-    r0, r1, r2 = rvec[0], rvec[1], rvec[2]
-    t2 = r0 * r0 + r1 * r1 + r2 * r2
-    small = t2 < 1e-4
-    t2s = jnp.where(small, 1.0, t2)  # double where: the exact branch never sees t = 0
-    t = jnp.sqrt(t2s)
-    sn, cs = jnp.sin(t), jnp.cos(t)
-    a_ex, b_ex = sn / t, (1.0 - cs) / t2s
-    a = jnp.where(small, 1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0)), a_ex)
-    b = jnp.where(small, 0.5 - t2 / 24.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0)), b_ex)
-    da = jnp.where(small, -1.0 / 6.0 + t2 / 60.0 - t2 * t2 / 1680.0, (cs - a_ex) / (2.0 * t2s))
-    db = jnp.where(small, -1.0 / 24.0 + t2 / 360.0 - t2 * t2 / 13440.0, (a_ex / 2.0 - b_ex) / t2s)
-    r = (r0, r1, r2)
-    z = jnp.zeros_like(r0)
-    K = ((z, -r2, r1), (r2, z, -r0), (-r1, r0, z))
-    eye = lambda i, j: 1.0 if i == j else 0.0
-    # d [r]x / d r_k is the cross-product matrix of e_k: entries +-1 by the Levi-Civita symbol.
-    levi = lambda i, j, k: {(2, 1, 0): 1.0, (0, 2, 1): 1.0, (1, 0, 2): 1.0, (1, 2, 0): -1.0,
-                            (2, 0, 1): -1.0, (0, 1, 2): -1.0}.get((i, j, k), 0.0)
-    K2 = [[r[i] * r[j] - eye(i, j) * t2 for j in range(3)] for i in range(3)]
-    R = jnp.stack([jnp.stack([eye(i, j) + a * K[i][j] + b * K2[i][j] for j in range(3)])
-                   for i in range(3)])
-    dR = jnp.stack([jnp.stack([jnp.stack([
-        2.0 * r[k] * (da * K[i][j] + db * K2[i][j]) + a * levi(i, j, k)
-        + b * (eye(i, k) * r[j] + eye(j, k) * r[i] - 2.0 * eye(i, j) * r[k])
-        for k in range(3)]) for j in range(3)]) for i in range(3)])
-    return R, dR
 
 
 def parameter_names(distortion: str) -> tuple[str, ...]:

@@ -43,6 +43,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from diffcam._custom_types import Array, Float
 from diffcam._fusion import fenced
@@ -124,183 +125,173 @@ class LMSolution(eqx.Module):
     residuals: Float[Array, "V P k"]
 
 
-def _blocks(fn, loss, shared, views, data, weights, scale):
-    """Robust cost and normal-equation blocks at (shared, views)."""
-
+def _generic_linearize(fn, shared, views, data):
+    """Residuals `(V, P, k)` and columns `(V, n + p, k * P)` of any per-view `fn` (its own
+    `linearize` method, else `jax.jacfwd`), vmapped over the views."""
     n = shared.shape[0]
     linearize = getattr(fn, "linearize", None)
 
-    def lin(b, d, w):
+    def lin(b, d):
         if linearize is not None:
             return linearize(shared, b, d)
         e = fn(shared, b, d)  # (P, k): one k-vector residual per point
         # One Jacobian over the concatenated [shared, view] vector: a single batch of tangents,
         # which compiles to a smaller program than jacfwd with argnums=(0, 1).
-        J = jax.jacfwd(lambda z: fn(z[:n], z[n:], d))(jnp.concatenate([shared, b]))
-        return e, jnp.where((w > 0)[:, None, None], J, 0.0)  # a user's fn may be NaN on padding
+        return e, jax.jacfwd(lambda z: fn(z[:n], z[n:], d))(jnp.concatenate([shared, b]))
 
-    # The residuals and Jacobians are materialised behind a fence, so that XLA does not fuse the
-    # model into the product below and recompute it there (at 1000 views the kernel went from 39 to
-    # 35 ms with the fence, and to 21 ms with the one batched product).
-    live = jnp.all(jnp.isfinite(shared))
-    E, JJ = fenced(live, jax.vmap(lin), views, data, weights)
+    # Materialised behind a fence, so that XLA does not fuse the model into the product that
+    # follows and compute it again there.
+    E, J = fenced(jnp.all(jnp.isfinite(shared)), jax.vmap(lin), views, data)  # (V,P,k), (V,P,k,n+p)
+    nv, P, k = E.shape
+    return E, jnp.transpose(J, (0, 3, 2, 1)).reshape(nv, J.shape[-1], k * P), None
 
+
+def _blocks(fn, loss, shared, views, data, weights, scale):
+    """Robust cost, normal-equation blocks `U, V, W, g_shared, g_views` and residuals at
+    (shared, views).
+
+    The model gives, per view, its residuals and its Jacobian as columns over the view's points
+    (`(V, n + p, k * P)`, points last: the layout in which the batched product below runs fastest),
+    from `fn.linearize_views(shared, views, data)` when it has one (a hand-written chain rule, see
+    `fitting.calibrate.CameraModel`), else from `jax.vmap(jax.jacfwd(fn))`. The model may return
+    its view columns with respect to a local parametrisation together with the per-view factor
+    `T (V, p, p)` that maps them to `views`' own (columns times T): it is applied to the small
+    blocks, not to every point.
+    """
+    n, p = shared.shape[0], views.shape[-1]
+    linearize = getattr(fn, "linearize_views", None)
+    if linearize is None:
+        linearize = functools.partial(_generic_linearize, fn)
+    E, J, T = linearize(shared, views, data)
+    nv, P, k = E.shape
     ok = weights > 0
-    E = jnp.where(ok[..., None], E, 0.0)
+    E = jnp.where(ok[..., None], E, 0.0)  # a user's fn may be NaN on padding
     s = jnp.sum(E * E, axis=-1)
     rho, drho = robust_rho(s, loss, scale)
     cost = jnp.sum(jnp.where(ok, weights * rho, 0.0))
-    sw = jnp.where(ok, jnp.sqrt(weights * drho), 0.0)[..., None, None]
-    # One batched product [J, r]^T [J, r] gives every block of each view (U_i, V_i, W_i, g_i) at
-    # once. Padded points repeat a real one, so their Jacobian rows are finite and the weight 0
-    # removes them. (A product with a transposed slice, J^T [J, r], ran 3x slower on the CPU.)
-    Jr = (jnp.concatenate([JJ, E[..., None]], axis=-1) * sw).reshape(E.shape[0], -1, JJ.shape[-1] + 1)
-    G = jnp.einsum("vpi,vpj->vij", Jr, Jr)
+    sw = jnp.tile(jnp.where(ok, jnp.sqrt(weights * drho), 0.0), (1, k))[:, None, :]  # (V, 1, kP)
+    Er = jnp.swapaxes(E, 1, 2).reshape(nv, 1, k * P)
+    # Padded points repeat a real one, so their Jacobian is finite and the weight 0 removes them;
+    # the where keeps a user's NaN there out of the product.
+    Jr = jnp.concatenate([jnp.where(sw > 0, J, 0.0), Er], axis=1) * sw
+    # One batched product [J, r] [J, r]^T gives every block of each view (U_i, V_i, W_i, g_i).
+    G = jnp.einsum("vkq,vlq->vkl", Jr, Jr)
+    if T is not None:  # view rows and columns to the views' own parameters: T^T G T
+        Gb = jnp.sum(T[:, :, :, None] * G[:, n:n + p, None, :], axis=1)  # (V, p, K)
+        G = jnp.concatenate([G[:, :n], Gb, G[:, n + p:]], axis=1)
+        Gc = jnp.sum(G[:, :, n:n + p, None] * T[:, None], axis=2)  # (V, K, p)
+        G = jnp.concatenate([G[:, :, :n], Gc, G[:, :, n + p:]], axis=2)
     return (cost, jnp.sum(G[:, :n, :n], 0), G[:, n:-1, n:-1], G[:, :n, n:-1], jnp.sum(G[:, :n, -1], 0),
             G[:, n:-1, -1], E)
 
 
-# Compile time is part of the first call. On the CPU backend, dropping LLVM's expensive passes and
-# XLA's newer (MLIR) fusion emitters cuts the kernel's compile time about 2.5x and changes its run
-# time by under 10 % (measured on the calibration kernel, 15 and 1000 views).
-@functools.partial(jax.jit, static_argnames=("fn", "loss"),
-                   compiler_options={"xla_llvm_disable_expensive_passes": True,
-                                     "xla_cpu_use_fusion_emitters": False})
-def _evaluate(fn, loss, shared, views, data, weights, scale):
-    # Packed into one array: one device-to-host transfer per iteration instead of six (each costs
-    # ~20 us of synchronisation, a tenth of an iteration at 15 views). The residuals stay on the
-    # device until the caller wants them.
-    cost, U, V, W, ga, gb, e = _blocks(fn, loss, shared, views, data, weights, scale)
-    packed = jnp.concatenate([cost[None], U.ravel(), V.ravel(), W.ravel(), ga, gb.ravel()])
-    return packed, e
-
-
-def _unpack(packed, n, nv, p):
-    """Host-side views of `_evaluate`'s packed blocks: cost, U, V, W, ga, gb."""
-    sizes = np.cumsum([1, n * n, nv * p * p, nv * n * p, n])
-    c, U, V, W, ga, gb = np.split(np.asarray(packed), sizes)
-    return (float(c[0]), U.reshape(n, n), V.reshape(nv, p, p), W.reshape(nv, n, p), ga,
-            gb.reshape(nv, p))
-
-
-def _masked(U, W, ga, mask):
-    U = U * mask[:, None] * mask[None, :] + np.diag(1.0 - mask)
-    return U, W * mask[None, :, None], ga * mask
-
-
 def _solve_damped(U, V, W, ga, gb, lam):
-    """Step of `(A + lam diag(A)) h = -g` by the Schur complement on the per-view blocks (numpy).
+    """Step of `(A + lam diag(A)) h = -g` by the Schur complement on the per-view blocks.
 
-    Raises `np.linalg.LinAlgError` when the damped system is singular or its Schur complement not
-    positive definite (the caller rejects the step and raises the damping).
+    A damped system that is not positive definite gives a non-finite step (Cholesky's NaN), which
+    the caller rejects, raising the damping.
     """
     # A floor on the damping diagonal keeps a parameter with a zero column (unobservable) finite.
-    dU = np.diag(U)
-    dV = np.diagonal(V, axis1=-2, axis2=-1)
-    Ud = U + np.diag(lam * np.maximum(dU, 1e-12 * np.max(dU)))
+    dU = jnp.diag(U)
+    dV = jnp.diagonal(V, axis1=-2, axis2=-1)
     p = V.shape[-1]
-    Vd = V + (lam * np.maximum(dV, 1e-12 * np.max(dV, axis=-1, keepdims=True)))[..., None] * (
-        np.eye(p))
+    Ud = U + jnp.diag(lam * jnp.maximum(dU, 1e-12 * jnp.max(dU)))
+    Vd = V + (lam * jnp.maximum(dV, 1e-12 * jnp.max(dV, axis=-1, keepdims=True)))[..., None] * (
+        jnp.eye(p, dtype=V.dtype))
     # One batched solve gives V_i^-1 W_i^T and V_i^-1 gb_i together.
-    Z = np.linalg.solve(Vd, np.concatenate([np.swapaxes(W, -1, -2), gb[..., None]], axis=-1))
+    Lv = jnp.linalg.cholesky(Vd)
+    Z = jax.scipy.linalg.cho_solve((Lv, True),
+                                   jnp.concatenate([jnp.swapaxes(W, -1, -2), gb[..., None]], -1))
     YT, Vg = Z[..., :-1], Z[..., -1]  # (V, p, n), (V, p)
-    S = Ud - np.einsum("vip,vpj->ij", W, YT)
-    b = -ga + np.einsum("vip,vp->i", W, Vg)
+    S = Ud - jnp.einsum("vip,vpj->ij", W, YT)
+    b = -ga + jnp.einsum("vip,vp->i", W, Vg)
     # Jacobi scaling: the shared block mixes pixels and dimensionless distortion coefficients.
-    d = np.sqrt(np.maximum(np.diag(S), np.finfo(S.dtype).tiny))
-    L = np.linalg.cholesky(S / d[:, None] / d[None, :])
-    ha = np.linalg.solve(L.T, np.linalg.solve(L, b / d)) / d
-    hb = -Vg - np.einsum("vpi,i->vp", YT, ha)
+    d = jnp.sqrt(jnp.maximum(jnp.diag(S), jnp.finfo(S.dtype).tiny))
+    L = jnp.linalg.cholesky(S / d[:, None] / d[None, :])
+    ha = jax.scipy.linalg.cho_solve((L, True), b / d) / d
+    hb = -Vg - jnp.einsum("vpi,i->vp", YT, ha)
     return ha, hb
 
 
 def _predicted(U, V, W, ga, gb, ha, hb):
     """Decrease of the Gauss-Newton model of the cost: `-2 h.g - h.A h`."""
-    Aha = U @ ha + np.einsum("vip,vp->i", W, hb)
-    Ahb = np.einsum("vip,i->vp", W, ha) + np.einsum("vpq,vq->vp", V, hb)
-    hg = ha @ ga + np.sum(hb * gb)
-    hAh = ha @ Aha + np.sum(hb * Ahb)
-    return -2.0 * hg - hAh
+    Aha = U @ ha + jnp.einsum("vip,vp->i", W, hb)
+    Ahb = jnp.einsum("vip,i->vp", W, ha) + jnp.einsum("vpq,vq->vp", V, hb)
+    return -2.0 * (ha @ ga + jnp.sum(hb * gb)) - (ha @ Aha + jnp.sum(hb * Ahb))
 
 
 def _gscaled(U, V, ga, gb, cost, mask):
     """MINPACK's gradient test: the largest cosine between the residual vector and a Jacobian
     column, `|g_j| / (sqrt(A_jj) sqrt(cost))`."""
-    dA = np.concatenate([np.diag(U) * mask, np.diagonal(V, axis1=-2, axis2=-1).reshape(-1)])
-    g = np.concatenate([ga * mask, gb.reshape(-1)])
-    return np.max(np.abs(g) / np.sqrt(np.maximum(dA, 1e-300) * np.maximum(cost, 1e-300)))
+    dA = jnp.concatenate([jnp.diag(U) * mask, jnp.diagonal(V, axis1=-2, axis2=-1).reshape(-1)])
+    g = jnp.concatenate([ga * mask, gb.reshape(-1)])
+    return jnp.max(jnp.abs(g) / jnp.sqrt(jnp.maximum(dA, 1e-300) * jnp.maximum(cost, 1e-300)))
 
 
+# Compile time is part of the first call. On the CPU backend, dropping LLVM's expensive passes and
+# XLA's newer (MLIR) fusion emitters cuts the compile time about 2.5x and changes the run time by
+# under 10 % (measured on the calibration problem, 15 and 1000 views).
+@functools.partial(jax.jit, static_argnames=("fn", "loss"),
+                   compiler_options={"xla_llvm_disable_expensive_passes": True,
+                                     "xla_cpu_use_fusion_emitters": False})
 def _lm(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xtol, ftol, gtol, lam0):
-    """The Levenberg-Marquardt iteration, driven from numpy around one compiled evaluation.
+    """The whole Levenberg-Marquardt iteration as one compiled `while_loop`.
 
-    Each iteration is one call of `_evaluate` (residuals, Jacobians and normal-equation blocks at the
-    trial point, all views at once) and a few numpy operations on the `n x n` and `V` times `p x p`
-    blocks. Keeping the small dense linear algebra out of XLA is what keeps the first call fast: the
-    compiled program is only the model and its Jacobian (XLA:CPU compiles each fused kernel in tens of
-    milliseconds, and Cholesky factorisations, triangular solves and the stopping logic inside a
-    `while_loop` more than doubled the compile time), and numpy's LAPACK is as fast on these sizes.
-    The price is one dispatch of the compiled kernel per iteration (about 1 ms at 15 views on a loaded
-    2-core machine), which a `while_loop` would not pay.
+    The model is evaluated at one place only, the trial point of each pass (the first pass
+    evaluates the initial point with a zero step and always accepts it), so that the program holds
+    one copy of the model and its Jacobian: compile time is part of the first calibration. One pass
+    per iteration, with no transfer to the host: at 15 views an iteration costs about a third of
+    what a host-driven loop around a compiled evaluation did.
     """
-    a, b = np.asarray(shared0, np.float64), np.asarray(views0, np.float64)
+    n, (nv, p) = shared0.shape[0], views0.shape
+    f = shared0.dtype
+    zeros = lambda *s: jnp.zeros(s, f)
+    P, k = jax.eval_shape(lambda a, b: _blocks(fn, loss, a, b, data, weights, scale),
+                          shared0, views0)[-1].shape[1:]
+    Umask = mask[:, None] * mask[None, :]
 
-    def ev(a, b):
-        packed, e = _evaluate(fn, loss, a, b, data, weights, scale)
-        return (*_unpack(packed, a.shape[0], *b.shape), e)
+    def body(st):
+        a, b, cost, U, V, W, ga, gb, E, lam, nu, it, stop, first, cost0 = st
+        Um, Wm, gam = U * Umask + jnp.diag(1.0 - mask), W * mask[None, :, None], ga * mask
+        ha, hb = _solve_damped(Um, V, Wm, gam, gb, lam)
+        pred = _predicted(Um, V, Wm, gam, gb, ha, hb)
+        step_ok = jnp.isfinite(pred) & jnp.all(jnp.isfinite(ha)) & jnp.all(jnp.isfinite(hb))
+        ha, hb = jnp.where(first, 0.0, ha), jnp.where(first, 0.0, hb)
+        a1, b1 = a + ha, b + hb
+        cost1, U1, V1, W1, ga1, gb1, E1 = _blocks(fn, loss, a1, b1, data, weights, scale)
+        finite = (jnp.isfinite(cost1) & jnp.all(jnp.isfinite(U1)) & jnp.all(jnp.isfinite(V1))
+                  & jnp.all(jnp.isfinite(W1)))
+        accept = first | (step_ok & finite & (cost1 < cost))
+        gain = jnp.where(pred > 0, (cost - cost1) / pred, -1.0)
+        small = (jnp.sqrt(jnp.sum(ha**2) + jnp.sum(hb**2))
+                 <= xtol * (jnp.sqrt(jnp.sum(a**2) + jnp.sum(b**2)) + xtol))
+        gs = _gscaled(U1, V1, ga1, gb1, cost1, mask)
+        stop_accepted = jnp.select(
+            [small, cost - cost1 <= ftol * cost, gs <= gtol, cost1 == 0],
+            [XTOL, FTOL, GTOL, ZERO_COST], RUNNING)
+        stop_first = jnp.select([~finite, cost1 == 0, gs <= gtol], [NONFINITE, ZERO_COST, GTOL],
+                                RUNNING)
+        stop = jnp.where(first, stop_first, jnp.where(accept, stop_accepted, RUNNING))
+        # Nielsen's update, except that a good step may divide lambda by up to 10 (see above).
+        lam = jnp.where(first, lam, jnp.where(accept, lam * jnp.maximum(
+            0.1, 1.0 - (2.0 * gain - 1.0) ** 3), lam * nu))
+        nu = jnp.where(accept, 2.0, 2.0 * nu)
+        it = it + jnp.where(first, 0, 1)
+        stop = jnp.where((stop == RUNNING) & (lam > 1e16), STALLED, stop)
+        stop = jnp.where((stop == RUNNING) & (it >= max_iter), MAX_ITER, stop)
+        keep = lambda new, old: jnp.where(accept, new, old)
+        return (keep(a1, a), keep(b1, b), keep(cost1, cost), keep(U1, U), keep(V1, V), keep(W1, W),
+                keep(ga1, ga), keep(gb1, gb), keep(E1, E), lam, nu, it, stop, jnp.asarray(False),
+                jnp.where(first, cost1, cost0))
 
-    mask = np.asarray(mask, np.float64)
-    cost, U, V, W, ga, gb, e = ev(a, b)
-    cost0, lam, nu, it, stop = cost, float(lam0), 2.0, 0, RUNNING
-    if not (np.isfinite(cost) and np.all(np.isfinite(U)) and np.all(np.isfinite(V))
-            and np.all(np.isfinite(W))):
-        stop = NONFINITE
-    elif cost == 0:
-        stop = ZERO_COST
-    elif _gscaled(U, V, ga, gb, cost, mask) <= gtol:
-        stop = GTOL
-    while stop == RUNNING:
-        it += 1
-        Um, Wm, gam = _masked(U, W, ga, mask)
-        try:
-            with np.errstate(all="ignore"):
-                ha, hb = _solve_damped(Um, V, Wm, gam, gb, lam)
-                pred = _predicted(Um, V, Wm, gam, gb, ha, hb)
-            ok = bool(np.isfinite(pred) and np.all(np.isfinite(ha)) and np.all(np.isfinite(hb)))
-        except np.linalg.LinAlgError:
-            ok = False
-        if ok:
-            a1, b1 = a + ha, b + hb
-            cost1, U1, V1, W1, ga1, gb1, e1 = ev(a1, b1)
-            ok = (np.isfinite(cost1) and np.all(np.isfinite(U1)) and np.all(np.isfinite(W1))
-                  and np.all(np.isfinite(V1)))
-        accept = ok and cost1 < cost
-        if accept:
-            gain = (cost - cost1) / pred if pred > 0 else -1.0
-            lam *= max(0.1, 1.0 - (2.0 * gain - 1.0) ** 3)
-            nu = 2.0
-            x_norm = np.sqrt(np.sum(a**2) + np.sum(b**2))
-            h_norm = np.sqrt(np.sum(ha**2) + np.sum(hb**2))
-            cost_old = cost
-            a, b, cost, U, V, W, ga, gb, e = a1, b1, cost1, U1, V1, W1, ga1, gb1, e1
-            if h_norm <= xtol * (x_norm + xtol):
-                stop = XTOL
-            elif cost_old - cost <= ftol * cost_old:
-                stop = FTOL
-            elif _gscaled(U, V, ga, gb, cost, mask) <= gtol:
-                stop = GTOL
-            elif cost == 0:
-                stop = ZERO_COST
-        else:
-            lam *= nu
-            nu *= 2.0
-        if stop == RUNNING and lam > 1e16:
-            stop = STALLED
-        elif stop == RUNNING and it >= max_iter:
-            stop = MAX_ITER
-    return LMSolution(shared=a, views=b, cost=np.asarray(cost), initial_cost=np.asarray(cost0),
-                      iterations=np.asarray(it), stop=np.asarray(stop), lam=np.asarray(lam), U=U,
-                      V=V, W=W, g_shared=ga, g_views=gb, residuals=np.asarray(e))
+    inf = jnp.asarray(jnp.inf, f)
+    st = (shared0, views0, inf, zeros(n, n), jnp.broadcast_to(jnp.eye(p, dtype=f), (nv, p, p)),
+          zeros(nv, n, p), zeros(n), zeros(nv, p), zeros(nv, P, k), jnp.asarray(lam0, f),
+          jnp.asarray(2.0, f), jnp.asarray(0), jnp.asarray(RUNNING), jnp.asarray(True), inf)
+    a, b, cost, U, V, W, ga, gb, E, lam, _, it, stop, _, cost0 = lax.while_loop(
+        lambda st: st[12] == RUNNING, body, st)
+    return LMSolution(shared=a, views=b, cost=cost, initial_cost=cost0, iterations=it, stop=stop,
+                      lam=lam, U=U, V=V, W=W, g_shared=ga, g_views=gb, residuals=E)
 
 
 def structured_lm(
@@ -345,8 +336,10 @@ def structured_lm(
         # Transferred once, not at every iteration.
         data = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), data)
         weights = jnp.asarray(weights, jnp.float64)
-        return _lm(fn, loss, shared0, views0, data, weights, mask, float(loss_scale),
-                   int(max_iter), xtol, ftol, gtol, lam0)
+        sol = _lm(fn, loss, jnp.asarray(shared0), jnp.asarray(views0, jnp.float64), data, weights,
+                  jnp.asarray(mask, jnp.float64), float(loss_scale), int(max_iter), float(xtol),
+                  float(ftol), float(gtol), float(lam0))
+        return jax.tree.map(np.asarray, sol)
 
 
 def stop_message(stop) -> str:

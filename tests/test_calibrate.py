@@ -234,37 +234,44 @@ def test_float32_caller_setting_still_float64(views):
 
 
 def test_hand_jacobian_matches_jacfwd():
-    # The solver's chain-rule Jacobian (CameraModel.linearize) against jacfwd of the projection
-    # (diffcam.Camera), across the Taylor switch of the rotation's derivative (|r|^2 = 1e-4), at r = 0
-    # and near pi, with and without the tied aspect ratio. One compiled program per model (compile
-    # time dominates this test): fisheye, and opencv14, whose rational, prism and tilt terms contain
-    # every term of the smaller OpenCV models.
+    # The solver's chain-rule Jacobian (CameraModel.linearize_views, with its left-perturbation
+    # rotation columns mapped by the per-view factor) against jacfwd of the projection
+    # (diffcam.Camera), across the Taylor switch of the left Jacobian (|r|^2 = 1e-4), at r = 0 and
+    # near pi, with and without the tied aspect ratio. One compiled program per model (compile time
+    # dominates this test): fisheye, and opencv14, whose rational, prism and tilt terms contain every
+    # term of the smaller OpenCV models.
     import jax
     import jax.numpy as jnp
 
     from fitting.calibrate import DISTORTIONS, CameraModel
 
     rng = np.random.default_rng(5)
-    X = jnp.asarray(np.c_[rng.uniform(-100, 100, (20, 2)), rng.uniform(-5, 5, 20)])
-    uv = jnp.asarray(rng.uniform(0, 600, (20, 2)))
+    X = np.c_[rng.uniform(-100, 100, (20, 2)), rng.uniform(-5, 5, 20)]
+    uv = rng.uniform(0, 600, (20, 2))
     axis = np.array([0.6, -0.48, 0.64])
     angles = [0.0, 1e-7, 0.0099, 0.01, 0.0101, 0.3, np.pi - 1e-3]
-    poses = np.array([np.r_[t * axis, 10.0, -5.0, 600.0] for t in angles] * 2)
-    tie = np.repeat([0.0, 1.0], len(angles))
+    poses = jnp.asarray(np.array([np.r_[t * axis, 10.0, -5.0, 600.0] for t in angles]))
+    V = len(angles)
+    Xs, uvs = jnp.asarray(np.broadcast_to(X, (V, 20, 3))), jnp.asarray(np.broadcast_to(uv, (V, 20, 2)))
+    opts = {"xla_llvm_disable_expensive_passes": True, "xla_cpu_use_fusion_emitters": False}
     for distortion in ("opencv14", "fisheye"):
         m = CameraModel(*DISTORTIONS[distortion])
         a = jnp.asarray(np.r_[800.0, 0.99, 320.0, 240.0, 1.5, rng.normal(size=m.nd) * 0.02])
 
-        def both(p, t, m=m, a=a):
-            d = (X, uv, t)
-            return m.linearize(a, p, d), (m(a, p, d), *jax.jacfwd(m, (0, 1))(a, p, d))
+        def both(tie, m=m, a=a):
+            d = (Xs, uvs, jnp.full(V, tie))
+            ref = jax.vmap(lambda p, X, uv, t: (m(a, p, (X, uv, t)), *jax.jacfwd(m, (0, 1))(
+                a, p, (X, uv, t))))(poses, *d)
+            return m.linearize_views(a, poses, d), ref
 
-        opts = {"xla_llvm_disable_expensive_passes": True, "xla_cpu_use_fusion_emitters": False}
-        (e, J), (e2, Ja2, Jb2) = jax.jit(jax.vmap(both), compiler_options=opts)(poses, tie)
-        np.testing.assert_allclose(e, e2, atol=1e-9)
-        for got, want in ((J[..., :m.n], Ja2), (J[..., m.n:], Jb2)):
-            np.testing.assert_allclose(got, want, rtol=1e-9,
-                                       atol=1e-9 * float(jnp.max(jnp.abs(want))))
+        for tie in (0.0, 1.0):
+            (e, cols, T), (e2, Ja2, Jb2) = jax.jit(both, compiler_options=opts)(tie)
+            np.testing.assert_allclose(e, e2, atol=1e-9)
+            J = np.asarray(cols).reshape(V, m.n + 6, 2, 20).transpose(0, 3, 2, 1)  # (V, P, 2, K)
+            Jb = np.einsum("vpck,vkl->vpcl", J[..., m.n:], np.asarray(T))
+            for got, want in ((J[..., :m.n], Ja2), (Jb, Jb2)):
+                np.testing.assert_allclose(got, want, rtol=1e-9,
+                                           atol=1e-9 * float(jnp.max(jnp.abs(want))))
 
 
 def test_fisheye_matches_opencv_fisheye_calibrate():
