@@ -30,6 +30,7 @@ from .calibrate import (
     calibrate_camera,
     check_views,
     pad_views,
+    pose_covariance,
     rotate,
     std_opencv_order,
 )
@@ -211,7 +212,7 @@ def stereo_calibrate(
     w = np.concatenate([wl, wl], axis=1)
     smodel = StereoModel(model)
     with jax.enable_x64(True):  # float64 whatever the caller's setting
-        data = (jnp.asarray(X), jnp.asarray(uvl), jnp.asarray(uvr), jnp.full(len(X), float(tie)))
+        data = (X, uvl, uvr, np.full(len(X), float(tie)))
         sol = lm.structured_lm(smodel, a0, poses0, data, w, mask=full_mask, loss=loss,
                                loss_scale=loss_scale, max_iter=max_iter, xtol=xtol, ftol=ftol,
                                gtol=gtol)
@@ -244,9 +245,7 @@ def stereo_calibrate(
     std_l, std_r = std[:n].copy(), std[n:2 * n].copy()
     if tie:
         std_l[1], std_r[1] = a[1] * std_l[0], a[n + 1] * std_r[0]
-    Wm = sol.W * full_mask[None, :, None]
-    G = np.einsum("vpq,viq->vpi", Vinv, Wm)
-    cov_p = s2 * Vinv + np.einsum("vpi,ij,vqj->vpq", G, cov, G)
+    cov_p = pose_covariance(Vinv, sol.W, full_mask, cov, s2)
     K_l = _camera_matrix_from(a[:n], tie)
     K_r = _camera_matrix_from(a[n:2 * n], tie)
     om, T = a[2 * n:2 * n + 3], a[2 * n + 3:]

@@ -25,40 +25,50 @@ class DegenerateViewsError(ValueError):
 
 
 def _normalizer_np(p):
+    """Hartley's normalisation of `(V, N, 2)` points: per view the centroid `c (V, 2)` and the scale
+    `s (V,)` that brings the mean distance to the centroid to sqrt(2)."""
     c = p.mean(-2)
-    d = np.mean(np.linalg.norm(p - c[..., None, :], axis=-1), axis=-1)
-    s = np.sqrt(2.0) / np.where(d > 0, d, 1.0)
-    T = np.zeros(p.shape[:-2] + (3, 3))
-    T[..., 0, 0] = T[..., 1, 1] = s
-    T[..., :2, 2] = -s[..., None] * c
-    T[..., 2, 2] = 1.0
-    Ti = np.zeros_like(T)
-    Ti[..., 0, 0] = Ti[..., 1, 1] = 1.0 / s
-    Ti[..., :2, 2] = c
-    Ti[..., 2, 2] = 1.0
-    return T, Ti
+    d = np.sqrt(np.sum((p - c[:, None]) ** 2, axis=-1)).mean(-1)
+    return c, np.sqrt(2.0) / np.where(d > 0, d, 1.0)
+
+
+def _similarity(c, s, inverse=False):
+    """`(V, 3, 3)` matrices `x -> s (x - c)` (or their inverses `x -> x / s + c`)."""
+    T = np.zeros((len(s), 3, 3))
+    T[:, 0, 0] = T[:, 1, 1] = 1.0 / s if inverse else s
+    T[:, :2, 2] = c if inverse else -s[:, None] * c
+    T[:, 2, 2] = 1.0
+    return T
 
 
 def dlt_homographies(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """Batched normalised DLT, `(V, N, 2) x 2 -> (V, 3, 3)`: `diffcam.homography.find_homography`.
 
-    The same algorithm (Hartley normalisation, null vector of `A^T A` by `eigh`, `H[2, 2] = 1`) in
-    numpy. The initialisation runs once per calibration, outside any gradient, and jit-compiling the
-    JAX version costs over a second of the first calibration's time; the tests check both agree.
+    The same estimate (Hartley normalisation, the null vector of `A^T A`, `H[2, 2] = 1`) in numpy.
+    The initialisation runs once per calibration, outside any gradient, and jit-compiling the JAX
+    version costs over a second of the first calibration's time; the tests check both agree. The
+    null vector comes from the solution with `h9 = 1` refined by two steps of inverse iteration on
+    `A^T A` (each divides the error by the ratio of its two smallest eigenvalues): equal to the
+    eigenvector to rounding, and twice as fast as numpy's batched `eigh` on 9 x 9 matrices.
     """
-    Ts, _ = _normalizer_np(src)
-    Td, Tdi = _normalizer_np(dst)
-    a = src * Ts[:, None, [0, 1], [0, 1]] + Ts[:, None, :2, 2]
-    b = dst * Td[:, None, [0, 1], [0, 1]] + Td[:, None, :2, 2]
-    x, y = a[..., 0], a[..., 1]
-    u, v = b[..., 0], b[..., 1]
-    o, z = np.ones_like(x), np.zeros_like(x)
-    rows_u = np.stack([-x, -y, -o, z, z, z, u * x, u * y, u], axis=-1)
-    rows_v = np.stack([z, z, z, -x, -y, -o, v * x, v * y, v], axis=-1)
-    A = np.concatenate([rows_u, rows_v], axis=1)
-    _, V = np.linalg.eigh(np.swapaxes(A, -1, -2) @ A)
-    Hn = V[..., :, 0].reshape(-1, 3, 3)
-    H = Tdi @ Hn @ Ts
+    cs, ss = _normalizer_np(src)
+    cd, sd = _normalizer_np(dst)
+    a = (src - cs[:, None]) * ss[:, None, None]
+    b = (dst - cd[:, None]) * sd[:, None, None]
+    V, N = src.shape[:2]
+    x, y, u, v = a[..., 0], a[..., 1], b[..., 0], b[..., 1]
+    A = np.zeros((V, 2 * N, 9))
+    A[:, :N, 0], A[:, :N, 1], A[:, :N, 2] = -x, -y, -1.0
+    A[:, N:, 3], A[:, N:, 4], A[:, N:, 5] = -x, -y, -1.0
+    A[:, :N, 6], A[:, :N, 7], A[:, :N, 8] = u * x, u * y, u
+    A[:, N:, 6], A[:, N:, 7], A[:, N:, 8] = v * x, v * y, v
+    M = np.swapaxes(A, -1, -2) @ A
+    h = np.ones((V, 9, 1))
+    h[:, :8] = np.linalg.solve(M[:, :8, :8], -M[:, :8, 8:])
+    for _ in range(2):
+        h = np.linalg.solve(M, h)
+        h /= np.linalg.norm(h, axis=1, keepdims=True)
+    H = _similarity(cd, sd, inverse=True) @ h.reshape(V, 3, 3) @ _similarity(cs, ss)
     return H / H[:, 2:, 2:]
 
 
