@@ -167,7 +167,7 @@ class CameraModel:
             J += [Y[1] * g[2] - Y[2] * g[1], Y[2] * g[0] - Y[0] * g[2], Y[0] * g[1] - Y[1] * g[0]]
             J += list(g)
         cols = jnp.stack([jnp.concatenate([ju, jv], -1) for ju, jv in zip(Ju, Jv)], 1)
-        T = jnp.zeros((nv, 6, 6), Jl.dtype).at[:, :3, :3].set(Jl).at[:, 3:, 3:].set(jnp.eye(3))
+        T = jnp.pad(Jl, ((0, 0), (0, 3), (0, 3))) + jnp.pad(jnp.eye(3, dtype=Jl.dtype), ((3, 0), (3, 0)))
         return jnp.stack([eu, ev], -1), cols, T
 
 

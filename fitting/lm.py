@@ -147,8 +147,8 @@ def _generic_linearize(fn, shared, views, data):
 
 
 def _blocks(fn, loss, shared, views, data, weights, scale):
-    """Robust cost, normal-equation blocks `U, V, W, g_shared, g_views` and residuals at
-    (shared, views).
+    """Robust cost, per-view products `G = [J, r]^T [J, r]` (`(V, n + p + 1, n + p + 1)`, weighted;
+    `_split` gives the normal-equation blocks) and residuals at (shared, views).
 
     The model gives, per view, its residuals and its Jacobian as columns over the view's points
     (`(V, n + p, k * P)`, points last: the layout in which the batched product below runs fastest),
@@ -181,34 +181,71 @@ def _blocks(fn, loss, shared, views, data, weights, scale):
         G = jnp.concatenate([G[:, :n], Gb, G[:, n + p:]], axis=1)
         Gc = jnp.sum(G[:, :, n:n + p, None] * T[:, None], axis=2)  # (V, K, p)
         G = jnp.concatenate([G[:, :, :n], Gc, G[:, :, n + p:]], axis=2)
-    return (cost, jnp.sum(G[:, :n, :n], 0), G[:, n:-1, n:-1], G[:, :n, n:-1], jnp.sum(G[:, :n, -1], 0),
-            G[:, n:-1, -1], E)
+    return cost, G, E
+
+
+def _split(G, n):
+    """The normal-equation blocks `U, V, W, g_shared, g_views` of the per-view products `G`."""
+    return (jnp.sum(G[:, :n, :n], 0), G[:, n:-1, n:-1], G[:, :n, n:-1], jnp.sum(G[:, :n, -1], 0),
+            G[:, n:-1, -1])
+
+
+def _diagonal(M):
+    """The diagonal of `(..., m, m)` matrices as a masked sum: `jnp.diagonal` is a gather whose
+    indices XLA computes at run time, three more kernels to compile."""
+    return jnp.sum(M * jnp.eye(M.shape[-1], dtype=M.dtype), axis=-1)
+
+
+def _diag_matrix(d):
+    return d[..., None] * jnp.eye(d.shape[-1], dtype=d.dtype)
+
+
+def _spd_solve(A, B):
+    """`A^-1 B` for symmetric positive definite `A (..., m, m)`, `B (..., m, r)`, by Gauss-Jordan
+    elimination without pivoting (stable for SPD matrices), one pivot per pass of a `fori_loop`.
+
+    NaN where a pivot is not positive (`A` is not positive definite). Written out rather than
+    LAPACK's Cholesky and triangular solves: those cost about 0.3 s of lowering on their first use
+    in a process and 0.1-0.2 s of compilation each, all of it part of the first calibration; this
+    loop compiles to three small kernels and is as fast on these sizes (m <= 44).
+    """
+    m = A.shape[-1]
+    M = jnp.concatenate([A, B], axis=-1)
+
+    def pivot(k, carry):
+        M, ok = carry
+        row = lax.dynamic_index_in_dim(M, k, axis=-2, keepdims=False)  # (..., m + r)
+        piv = lax.dynamic_index_in_dim(row, k, axis=-1, keepdims=False)
+        ok = ok & (piv > 0)
+        row = row / piv[..., None]
+        col = lax.dynamic_index_in_dim(M, k, axis=-1, keepdims=False)  # (..., m)
+        M = M - col[..., :, None] * row[..., None, :]
+        return lax.dynamic_update_index_in_dim(M, row, k, axis=-2), ok
+
+    M, ok = lax.fori_loop(0, m, pivot, (M, jnp.ones(A.shape[:-2], bool)))
+    return jnp.where(ok[..., None, None], M[..., m:], jnp.nan)
 
 
 def _solve_damped(U, V, W, ga, gb, lam):
     """Step of `(A + lam diag(A)) h = -g` by the Schur complement on the per-view blocks.
 
-    A damped system that is not positive definite gives a non-finite step (Cholesky's NaN), which
-    the caller rejects, raising the damping.
+    A damped system that is not positive definite gives a non-finite step (`_spd_solve`'s NaN),
+    which the caller rejects, raising the damping.
     """
     # A floor on the damping diagonal keeps a parameter with a zero column (unobservable) finite.
-    dU = jnp.diag(U)
-    dV = jnp.diagonal(V, axis1=-2, axis2=-1)
+    dU, dV = _diagonal(U), _diagonal(V)
     p = V.shape[-1]
-    Ud = U + jnp.diag(lam * jnp.maximum(dU, 1e-12 * jnp.max(dU)))
+    Ud = U + _diag_matrix(lam * jnp.maximum(dU, 1e-12 * jnp.max(dU)))
     Vd = V + (lam * jnp.maximum(dV, 1e-12 * jnp.max(dV, axis=-1, keepdims=True)))[..., None] * (
         jnp.eye(p, dtype=V.dtype))
     # One batched solve gives V_i^-1 W_i^T and V_i^-1 gb_i together.
-    Lv = jnp.linalg.cholesky(Vd)
-    Z = jax.scipy.linalg.cho_solve((Lv, True),
-                                   jnp.concatenate([jnp.swapaxes(W, -1, -2), gb[..., None]], -1))
+    Z = _spd_solve(Vd, jnp.concatenate([jnp.swapaxes(W, -1, -2), gb[..., None]], -1))
     YT, Vg = Z[..., :-1], Z[..., -1]  # (V, p, n), (V, p)
     S = Ud - jnp.einsum("vip,vpj->ij", W, YT)
     b = -ga + jnp.einsum("vip,vp->i", W, Vg)
     # Jacobi scaling: the shared block mixes pixels and dimensionless distortion coefficients.
-    d = jnp.sqrt(jnp.maximum(jnp.diag(S), jnp.finfo(S.dtype).tiny))
-    L = jnp.linalg.cholesky(S / d[:, None] / d[None, :])
-    ha = jax.scipy.linalg.cho_solve((L, True), b / d) / d
+    d = jnp.sqrt(jnp.maximum(_diagonal(S), jnp.finfo(S.dtype).tiny))
+    ha = _spd_solve(S / d[:, None] / d[None, :], (b / d)[:, None])[:, 0] / d
     hb = -Vg - jnp.einsum("vpi,i->vp", YT, ha)
     return ha, hb
 
@@ -220,12 +257,13 @@ def _predicted(U, V, W, ga, gb, ha, hb):
     return -2.0 * (ha @ ga + jnp.sum(hb * gb)) - (ha @ Aha + jnp.sum(hb * Ahb))
 
 
-def _gscaled(U, V, ga, gb, cost, mask):
+def _gscaled(G, n, cost, mask):
     """MINPACK's gradient test: the largest cosine between the residual vector and a Jacobian
-    column, `|g_j| / (sqrt(A_jj) sqrt(cost))`."""
-    dA = jnp.concatenate([jnp.diag(U) * mask, jnp.diagonal(V, axis1=-2, axis2=-1).reshape(-1)])
-    g = jnp.concatenate([ga * mask, gb.reshape(-1)])
-    return jnp.max(jnp.abs(g) / jnp.sqrt(jnp.maximum(dA, 1e-300) * jnp.maximum(cost, 1e-300)))
+    column, `|g_j| / (sqrt(A_jj) sqrt(cost))`, from the per-view products `G`."""
+    dG, g = _diagonal(G)[:, :-1], G[:, :-1, -1]  # (V, n + p)
+    dA = jnp.concatenate([jnp.sum(dG[:, :n], 0) * mask, dG[:, n:].reshape(-1)])
+    gg = jnp.concatenate([jnp.sum(g[:, :n], 0) * mask, g[:, n:].reshape(-1)])
+    return jnp.max(jnp.abs(gg) / jnp.sqrt(jnp.maximum(dA, 1e-300) * jnp.maximum(cost, 1e-300)))
 
 
 # Compile time is part of the first call. On the CPU backend, dropping LLVM's expensive passes and
@@ -246,26 +284,27 @@ def _lm(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xtol, f
     n, (nv, p) = shared0.shape[0], views0.shape
     f = shared0.dtype
     zeros = lambda *s: jnp.zeros(s, f)
-    P, k = jax.eval_shape(lambda a, b: _blocks(fn, loss, a, b, data, weights, scale),
-                          shared0, views0)[-1].shape[1:]
+    # The residuals' shape from one view's residual function: far cheaper to trace than the blocks.
+    P, k = jax.eval_shape(fn, shared0, views0[0], jax.tree.map(lambda x: x[0], data)).shape
     Umask = mask[:, None] * mask[None, :]
 
     def body(st):
-        a, b, cost, U, V, W, ga, gb, E, lam, nu, it, stop, first, cost0 = st
-        Um, Wm, gam = U * Umask + jnp.diag(1.0 - mask), W * mask[None, :, None], ga * mask
+        a, b, cost, G, E, lam, nu, it, stop, first, cost0 = st
+        U, V, W, ga, gb = _split(G, n)
+        Um, Wm, gam = U * Umask + _diag_matrix(1.0 - mask), W * mask[None, :, None], ga * mask
         ha, hb = _solve_damped(Um, V, Wm, gam, gb, lam)
         pred = _predicted(Um, V, Wm, gam, gb, ha, hb)
-        step_ok = jnp.isfinite(pred) & jnp.all(jnp.isfinite(ha)) & jnp.all(jnp.isfinite(hb))
+        # One reduction per test: a NaN or an infinity anywhere makes the sum non-finite.
+        step_ok = jnp.isfinite(pred + jnp.sum(ha) + jnp.sum(hb))
         ha, hb = jnp.where(first, 0.0, ha), jnp.where(first, 0.0, hb)
         a1, b1 = a + ha, b + hb
-        cost1, U1, V1, W1, ga1, gb1, E1 = _blocks(fn, loss, a1, b1, data, weights, scale)
-        finite = (jnp.isfinite(cost1) & jnp.all(jnp.isfinite(U1)) & jnp.all(jnp.isfinite(V1))
-                  & jnp.all(jnp.isfinite(W1)))
+        cost1, G1, E1 = _blocks(fn, loss, a1, b1, data, weights, scale)
+        finite = jnp.isfinite(cost1 + jnp.sum(G1))
         accept = first | (step_ok & finite & (cost1 < cost))
         gain = jnp.where(pred > 0, (cost - cost1) / pred, -1.0)
         small = (jnp.sqrt(jnp.sum(ha**2) + jnp.sum(hb**2))
                  <= xtol * (jnp.sqrt(jnp.sum(a**2) + jnp.sum(b**2)) + xtol))
-        gs = _gscaled(U1, V1, ga1, gb1, cost1, mask)
+        gs = _gscaled(G1, n, cost1, mask)
         stop_accepted = jnp.select(
             [small, cost - cost1 <= ftol * cost, gs <= gtol, cost1 == 0],
             [XTOL, FTOL, GTOL, ZERO_COST], RUNNING)
@@ -280,16 +319,16 @@ def _lm(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xtol, f
         stop = jnp.where((stop == RUNNING) & (lam > 1e16), STALLED, stop)
         stop = jnp.where((stop == RUNNING) & (it >= max_iter), MAX_ITER, stop)
         keep = lambda new, old: jnp.where(accept, new, old)
-        return (keep(a1, a), keep(b1, b), keep(cost1, cost), keep(U1, U), keep(V1, V), keep(W1, W),
-                keep(ga1, ga), keep(gb1, gb), keep(E1, E), lam, nu, it, stop, jnp.asarray(False),
-                jnp.where(first, cost1, cost0))
+        return (keep(a1, a), keep(b1, b), keep(cost1, cost), keep(G1, G), keep(E1, E), lam, nu, it,
+                stop, jnp.asarray(False), jnp.where(first, cost1, cost0))
 
     inf = jnp.asarray(jnp.inf, f)
-    st = (shared0, views0, inf, zeros(n, n), jnp.broadcast_to(jnp.eye(p, dtype=f), (nv, p, p)),
-          zeros(nv, n, p), zeros(n), zeros(nv, p), zeros(nv, P, k), jnp.asarray(lam0, f),
-          jnp.asarray(2.0, f), jnp.asarray(0), jnp.asarray(RUNNING), jnp.asarray(True), inf)
-    a, b, cost, U, V, W, ga, gb, E, lam, _, it, stop, _, cost0 = lax.while_loop(
-        lambda st: st[12] == RUNNING, body, st)
+    G0 = jnp.broadcast_to(jnp.pad(jnp.eye(p, dtype=f), ((n, 1), (n, 1))), (nv, n + p + 1, n + p + 1))
+    st = (shared0, views0, inf, G0, zeros(nv, P, k), jnp.asarray(lam0, f), jnp.asarray(2.0, f),
+          jnp.asarray(0), jnp.asarray(RUNNING), jnp.asarray(True), inf)
+    a, b, cost, G, E, lam, _, it, stop, _, cost0 = lax.while_loop(lambda st: st[8] == RUNNING,
+                                                                  body, st)
+    U, V, W, ga, gb = _split(G, n)
     return LMSolution(shared=a, views=b, cost=cost, initial_cost=cost0, iterations=it, stop=stop,
                       lam=lam, U=U, V=V, W=W, g_shared=ga, g_views=gb, residuals=E)
 
