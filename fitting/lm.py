@@ -12,12 +12,18 @@ The Gauss-Newton matrix then has the arrow shape
 and the per-view blocks are eliminated by the Schur complement `S = U - sum_i W_i V_i^-1 W_i^T`: one
 n x n solve and V batched p x p solves per iteration instead of one (n + pV)-square solve (Triggs et al.,
 "Bundle adjustment - a modern synthesis", 2000, section 6.1). Per-view residuals and Jacobians come from
-the model's own `linearize` method when it has one (a hand-written chain rule, see
-`fitting.calibrate.CameraModel`), else from `jax.vmap(jax.jacfwd(...))`; views are padded to a common
-point count and padded points carry weight 0, so that views with different point counts share one
-compiled program. That program (residuals, Jacobians, robust weights and the normal-equation blocks of
-all views) is the only compiled code: the iteration and its small dense linear algebra run in numpy
-(see `_lm` for why).
+the model's own `linearize_views` method when it has one (all views at once, a hand-written chain rule,
+see `fitting.calibrate.CameraModel`) or its per-view `linearize`, else from `jax.vmap(jax.jacfwd(...))`;
+views are padded to a common point count and padded points carry weight 0, so that views with
+different point counts share one compiled program.
+
+The whole iteration, the model, its Jacobian, the normal-equation blocks, the Schur solve and the
+stopping tests, is one compiled `while_loop` (`_lm`): nothing returns to the host until it stops. A
+host-driven loop around a compiled evaluation, with the small dense algebra in numpy, spent more on
+dispatches, transfers and numpy calls than on arithmetic: a 15-view calibration took 15.7 ms that way
+and 8.1 ms this way (`benchmarks/bench_calibrate.py`, together with the structure-of-arrays
+model). Compile time is part of the first call, so the program is kept small: the model appears once,
+and the SPD solves are a short Gauss-Jordan loop rather than LAPACK calls (`_spd_solve`).
 
 Damping is Marquardt's (`lambda * diag`), with Nielsen's gain-ratio update of lambda (Madsen, Nielsen and
 Tingleff, "Methods for non-linear least squares problems", 2004, section 3.2), except that a good step

@@ -83,3 +83,23 @@ def test_nonfinite_start_is_reported():
     assert int(sol.stop) == lm.NONFINITE
     with pytest.raises(ValueError, match="loss"):
         lm.structured_lm(Circles(), a, b, jnp.asarray(d), np.ones(d.shape[:2]), loss="tukey")
+
+
+def test_spd_solve_matches_numpy_and_flags_indefinite():
+    # The solver's SPD solve (Gauss-Jordan without pivoting) against numpy, batched, and its NaN for a
+    # matrix that is not positive definite (a rejected step, not a wrong one).
+    rng = np.random.default_rng(0)
+    M = rng.normal(size=(4, 7, 7))
+    A = M @ np.swapaxes(M, 1, 2) + 1e-3 * np.eye(7)
+    d = np.logspace(-3, 3, 7)  # badly scaled, as the pose blocks are (radians against millimetres)
+    A[1] = d[:, None] * A[1] * d[None, :]
+    B = rng.normal(size=(4, 7, 3))
+    X = np.asarray(jax.jit(lm._spd_solve)(A, B))
+    ref = np.linalg.solve(A, B)
+    for x, r, a in zip(X, ref, A):  # backward error: the residual is at rounding level
+        np.testing.assert_allclose(a @ x, a @ r, atol=1e-12 * np.abs(a).max() * np.abs(r).max())
+    np.testing.assert_allclose(X[[0, 2, 3]], ref[[0, 2, 3]], rtol=1e-8)
+    bad = A.copy()
+    bad[2] -= 2 * np.linalg.eigvalsh(bad[2])[-1] * np.eye(7)  # negative definite
+    X = np.asarray(jax.jit(lm._spd_solve)(bad, B))
+    assert np.all(np.isnan(X[2])) and np.all(np.isfinite(X[[0, 1, 3]]))
