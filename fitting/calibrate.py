@@ -104,7 +104,8 @@ class CameraModel:
 
     def linearize_views(self, a, poses, data):
         """Residuals `(V, P, 2)` and Jacobian columns `(V, n + 6, 2 P)` of all views by the chain
-        rule, and the per-view factor `Jl (V, 6, 6)` of the pose columns (see `fitting.lm._blocks`).
+        rule, and the per-view factor `blockdiag(Jl, I) (V, 6, 6)` of the pose columns (see
+        `fitting.lm._blocks`).
 
         Equal to `jax.jacfwd` of `__call__` (the tests check it), built from small pieces in a
         structure-of-arrays layout (one `(V, P)` array per quantity):
@@ -120,19 +121,20 @@ class CameraModel:
           each of the ~30 columns it assembles.
         """
         X, uv, tie = data
-        tie = tie[0]
+        tie = tie[0]  # one camera: the same aspect-ratio tie for every view (as calibrate_camera sets)
         nv, P = X.shape[:2]
         R, Jl = rotation_and_left_jacobian(poses[:, :3])
         t = poses[:, 3:]
         live = jnp.all(jnp.isfinite(a))
 
-        def frame(R, t, X):  # (6, V, P): R X, then x, y and 1 / Z (NaN behind the camera)
+        def frame(R, t, X):  # (6, V, P): R X, then x, y and 1 / Z
             Y = jnp.einsum("vij,vpj->ivp", R, X)
             Z = Y[2] + t[:, 2:3]
-            valid = Z > 0
-            iz = 1.0 / jnp.where(valid, Z, 1.0)
+            # Behind the camera everything is NaN, the residual too (as `__call__` gives it): the
+            # solver rejects such a step, and a start there is reported as non-finite.
+            iz = jnp.where(Z > 0, 1.0 / jnp.where(Z > 0, Z, 1.0), jnp.nan)
             return jnp.concatenate([Y, jnp.stack([(Y[0] + t[:, 0:1]) * iz, (Y[1] + t[:, 1:2]) * iz,
-                                                  jnp.where(valid, iz, jnp.nan)])])
+                                                  iz])])
 
         F = fenced(live, frame, R, t, X)
         Y, x, y, iz = F[:3], F[3], F[4], F[5]
@@ -192,7 +194,7 @@ def rotation_and_left_jacobian(rvec: Float[Array, "*b 3"]) -> tuple[Array, Array
     z = jnp.zeros_like(t2)
     K = jnp.stack([jnp.stack([z, -r2, r1], -1), jnp.stack([r2, z, -r0], -1),
                    jnp.stack([-r1, r0, z], -1)], -2)
-    K2 = rvec[..., :, None] * rvec[..., None, :] - t2[..., None, None] * jnp.eye(3)
+    K2 = rvec[..., :, None] * rvec[..., None, :] - t2[..., None, None] * jnp.eye(3, dtype=rvec.dtype)
     eye = jnp.eye(3, dtype=rvec.dtype)
     R = eye + a[..., None, None] * K + b[..., None, None] * K2
     Jl = eye + b[..., None, None] * K + c[..., None, None] * K2
@@ -424,18 +426,16 @@ def pose_covariance(Vinv, W, mask, cov, s2):
 def _full_covariance(U, V, W, mask, s2):
     n, p, nv = U.shape[0], V.shape[-1], V.shape[0]
     cov_a, _, Vinv = _schur_cov(U, V, W, mask, s2)
-    Wm = W * mask[None, :, None]
     Sinv = cov_a / s2
+    G = Vinv @ np.swapaxes(W * mask[None, :, None], 1, 2)  # V_i^-1 W_i^T, (V, p, n)
     out = np.zeros((n + p * nv, n + p * nv))
     out[:n, :n] = Sinv
-    C = -np.einsum("ij,vjp,vpq->viq", Sinv, Wm, Vinv)  # (V, n, p)
-    out[:n, n:] = C.transpose(1, 0, 2).reshape(n, -1)
-    out[n:, :n] = out[:n, n:].T
-    G = np.einsum("vpq,viq->vpi", Vinv, Wm)  # V_i^-1 W_i^T
-    cross = np.einsum("vpi,ij,wqj->vpwq", G, Sinv, G)
+    out[n:, :n] = -(G @ Sinv).reshape(p * nv, n)
+    out[:n, n:] = out[n:, :n].T
+    Gf = G.reshape(p * nv, n)
+    out[n:, n:] = Gf @ Sinv @ Gf.T
     for i in range(nv):
-        cross[i, :, i, :] += Vinv[i]
-    out[n:, n:] = cross.reshape(p * nv, p * nv)
+        out[n + p * i:n + p * (i + 1), n + p * i:n + p * (i + 1)] += Vinv[i]
     return s2 * out
 
 
@@ -594,9 +594,9 @@ def calibrate_camera(
     X, uv, w = pad_views(obj, img)
     with jax.enable_x64(True):  # float64 whatever the caller's setting
         data = (X, uv, np.full(len(X), float(tie)))
-        solve = lambda a, p, w: jax.tree.map(np.asarray, lm.structured_lm(
+        solve = lambda a, p, w: lm.structured_lm(
             model, a, p, data, w, mask=mask, loss=loss, loss_scale=loss_scale, max_iter=max_iter,
-            xtol=xtol, ftol=ftol, gtol=gtol))
+            xtol=xtol, ftol=ftol, gtol=gtol)
         sol = solve(a0, poses0, w)
         rejected: list = []
         if reject_outliers is not None:

@@ -13,7 +13,7 @@ and the per-view blocks are eliminated by the Schur complement `S = U - sum_i W_
 n x n solve and V batched p x p solves per iteration instead of one (n + pV)-square solve (Triggs et al.,
 "Bundle adjustment - a modern synthesis", 2000, section 6.1). Per-view residuals and Jacobians come from
 the model's own `linearize_views` method when it has one (all views at once, a hand-written chain rule,
-see `fitting.calibrate.CameraModel`) or its per-view `linearize`, else from `jax.vmap(jax.jacfwd(...))`;
+see `fitting.calibrate.CameraModel`), else from `jax.vmap(jax.jacfwd(...))`;
 views are padded to a common point count and padded points carry weight 0, so that views with
 different point counts share one compiled program.
 
@@ -132,14 +132,11 @@ class LMSolution(eqx.Module):
 
 
 def _generic_linearize(fn, shared, views, data):
-    """Residuals `(V, P, k)` and columns `(V, n + p, k * P)` of any per-view `fn` (its own
-    `linearize` method, else `jax.jacfwd`), vmapped over the views."""
+    """Residuals `(V, P, k)` and columns `(V, n + p, k * P)` of any per-view `fn` by `jax.jacfwd`,
+    vmapped over the views."""
     n = shared.shape[0]
-    linearize = getattr(fn, "linearize", None)
 
     def lin(b, d):
-        if linearize is not None:
-            return linearize(shared, b, d)
         e = fn(shared, b, d)  # (P, k): one k-vector residual per point
         # One Jacobian over the concatenated [shared, view] vector: a single batch of tangents,
         # which compiles to a smaller program than jacfwd with argnums=(0, 1).
@@ -368,12 +365,15 @@ def structured_lm(
     - `mask`: `(n,)` 1 for a free shared parameter, 0 for a fixed one (default: all free).
     - `loss`, `loss_scale`: robust loss (see `robust_rho`) and its scale in residual units.
     - `max_iter`, `xtol`, `ftol`, `gtol`: stopping criteria (MINPACK's meaning); `lam0`: initial
-      damping relative to the diagonal.
+      damping relative to the diagonal. `max_iter=0` evaluates the start only (stop `MAX_ITER`
+      unless the start already satisfies a test).
 
     **Returns:** an `LMSolution`; `stop` holds the reason (see `STOP_MESSAGES`).
     """
     if loss not in LOSSES:
         raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
+    if int(max_iter) < 0:
+        raise ValueError(f"max_iter must be >= 0, got {max_iter}")
     shared0 = np.asarray(shared0, np.float64)
     if mask is None:
         mask = np.ones_like(shared0)

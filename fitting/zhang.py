@@ -63,11 +63,14 @@ def dlt_homographies(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     A[:, :N, 6], A[:, :N, 7], A[:, :N, 8] = u * x, u * y, u
     A[:, N:, 6], A[:, N:, 7], A[:, N:, 8] = v * x, v * y, v
     M = np.swapaxes(A, -1, -2) @ A
-    h = np.ones((V, 9, 1))
-    h[:, :8] = np.linalg.solve(M[:, :8, :8], -M[:, :8, 8:])
-    for _ in range(2):
-        h = np.linalg.solve(M, h)
-        h /= np.linalg.norm(h, axis=1, keepdims=True)
+    try:
+        h = np.ones((V, 9, 1))
+        h[:, :8] = np.linalg.solve(M[:, :8, :8], -M[:, :8, 8:])
+        for _ in range(2):
+            h = np.linalg.solve(M, h)
+            h /= np.linalg.norm(h, axis=1, keepdims=True)
+    except np.linalg.LinAlgError:  # exactly singular (rare once `homographies` has checked the views)
+        h = np.linalg.eigh(M)[1][..., :, :1]
     H = _similarity(cd, sd, inverse=True) @ h.reshape(V, 3, 3) @ _similarity(cs, ss)
     return H / H[:, 2:, 2:]
 
@@ -107,8 +110,33 @@ def plane_frames(object_points: list[np.ndarray]) -> tuple[list[np.ndarray], lis
     return xy, T
 
 
+def _collinearity(points: list[np.ndarray]) -> np.ndarray:
+    """Per view, the ratio of the smaller to the larger principal variance of its 2-D points (0 for
+    collinear points)."""
+    if len({len(p) for p in points}) == 1:  # the usual case: one board, batched
+        groups = [np.stack(points)]
+    else:
+        groups = [p[None] for p in points]
+    out = []
+    for q in groups:
+        q = q - q.mean(1, keepdims=True)
+        a, b, c = (np.sum(q[..., i] * q[..., j], axis=1) for i, j in ((0, 0), (0, 1), (1, 1)))
+        half_tr, det = (a + c) / 2, a * c - b * b
+        root = np.sqrt(np.maximum(half_tr**2 - det, 0.0))
+        out.append(np.where(half_tr > 0, (half_tr - root) / np.where(half_tr > 0, half_tr + root,
+                                                                      1.0), 0.0))
+    return np.concatenate(out)
+
+
 def homographies(plane_xy: list[np.ndarray], image_points: list[np.ndarray]) -> np.ndarray:
     """`(V, 3, 3)` homographies plane -> image; views with equal point counts are batched together."""
+    for name, pts in (("target", plane_xy), ("image", image_points)):
+        spread = _collinearity(pts)
+        bad = np.flatnonzero(spread < 1e-10)
+        if bad.size:
+            raise DegenerateViewsError(
+                f"view(s) {bad.tolist()}: the {name} points are (nearly) collinear, which determines "
+                "no homography; remove the view or detect the whole board")
     H = np.zeros((len(plane_xy), 3, 3))
     groups: dict[int, list[int]] = {}
     for i, p in enumerate(plane_xy):

@@ -46,6 +46,13 @@ def test_matches_opencv_rms_and_parameters(views):
     np.testing.assert_allclose(res.std_intrinsics, std.ravel(), rtol=1e-3, atol=1e-9)
     # The truth is within a few sigma.
     assert abs(res.camera_matrix[0, 0] - K_TRUE[0, 0]) < 4 * res.std_intrinsics[0]
+    # The dense covariance agrees with the reported blocks: shared, and each view's pose sigmas.
+    C = res.full_covariance()
+    n = len(res.param_names)
+    np.testing.assert_allclose(C[:n, :n], res.covariance, rtol=1e-9, atol=1e-18)
+    std_pose = np.sqrt(np.diag(C)[n:]).reshape(-1, 6)
+    np.testing.assert_allclose(std_pose, res.std_extrinsics, rtol=1e-9)
+    assert np.allclose(C, C.T, rtol=0, atol=1e-12 * np.abs(C).max())
 
 
 @pytest.mark.parametrize("fix,flags", [
@@ -157,6 +164,29 @@ def test_bad_input():
         calibrate_camera(obj[:1], img[:1], SIZE)  # Zhang needs >= 2 views (zero skew)
     with pytest.raises(ValueError, match="image_size"):
         calibrate_camera(obj, img, (0, 480))
+    # A view whose corners are one row of the board (collinear): the closed form names it.
+    obj5, img5 = synthetic_views(5, seed=2)
+    row = [o[:9] for o in obj5], [p[:9] for p in img5]
+    with pytest.raises(DegenerateViewsError):
+        calibrate_camera(obj5[:4] + [row[0][4]], img5[:4] + [row[1][4]], SIZE)
+
+
+def test_start_behind_the_camera_is_non_finite():
+    # A start with the board behind the camera: the residuals are NaN (as the projection gives them),
+    # the solver reports a non-finite start, and nothing is silently finite.
+    import jax.numpy as jnp  # noqa: F401 (x64 is set by the conftest)
+
+    from fitting import lm
+    from fitting.calibrate import DISTORTIONS, CameraModel, pad_views
+
+    obj, img = synthetic_views(3, seed=1)
+    X, uv, w = pad_views(obj, img)
+    m = CameraModel(*DISTORTIONS["opencv5"])
+    a0 = np.r_[800.0, 790.0, 320.0, 240.0, 0.0, np.zeros(5)]
+    poses = np.tile(np.r_[0.0, 0.0, 0.0, 0.0, 0.0, -500.0], (3, 1))
+    sol = lm.structured_lm(m, a0, poses, (X, uv, np.zeros(3)), w)
+    assert int(sol.stop) == lm.NONFINITE
+    assert np.all(np.isnan(sol.residuals)) and not np.isfinite(sol.cost)
 
 
 def test_degenerate_parallel_boards():
