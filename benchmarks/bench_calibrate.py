@@ -1,7 +1,8 @@
 """calibrate_camera vs cv2.calibrateCamera on identical synthetic corners (9x6 board, opencv5 model).
 
 Prints, per view count, the median warm time of each over repeats (wall clock and process CPU time,
-interleaved so that both see the same machine load), their ratios, |rms - OpenCV's rms| and the
+interleaved so that both see the same machine load, with a pause before each call so that neither
+runs while the other's threads are still spinning), their ratios, |rms - OpenCV's rms| and the
 iteration counts; then the first call in a fresh Python process (a subprocess, compilation included,
 imports excluded, the persistent compilation cache off), also in wall and CPU time. Both solvers get
 tight stopping criteria so that both converge to the same minimum (OpenCV: COUNT+EPS, 1000, 1e-15).
@@ -44,6 +45,10 @@ print(json.dumps(dict(wall=time.perf_counter() - t0, cpu=time.process_time() - c
 
 
 def _timed(f):
+    # A pause before each timed call: OpenCV's worker threads keep spinning for a while after a
+    # call returns, and on a 2-core machine they would steal the CPU from whatever is timed next
+    # (diffcam's wall time at 15 views went from 7 to 12 ms that way, its CPU time unchanged).
+    time.sleep(0.05)
     t0, c0 = time.perf_counter(), time.process_time()
     out = f()
     return out, time.perf_counter() - t0, time.process_time() - c0
