@@ -203,21 +203,16 @@ def _diag_matrix(d):
     return d[..., None] * jnp.eye(d.shape[-1], dtype=d.dtype)
 
 
-def _spd_solve(A, B):
-    """`A^-1 B` for symmetric positive definite `A (..., m, m)`, `B (..., m, r)`, by Gauss-Jordan
-    elimination without pivoting (stable for SPD matrices), one pivot per pass of a `fori_loop`.
-
-    NaN where a pivot is not positive (`A` is not positive definite). Written out rather than
-    LAPACK's Cholesky and triangular solves: those cost about 0.3 s of lowering on their first use
-    in a process and 0.1-0.2 s of compilation each, all of it part of the first calibration; this
-    loop compiles to three small kernels and is as fast on these sizes (m <= 44).
+def _eliminate(M, start, stop):
+    """Gauss-Jordan elimination without pivoting on the pivots `start .. stop - 1` of the augmented
+    matrices `M (..., m, c)`, one pivot per pass of a `fori_loop`: each pivot row is divided by its
+    pivot and its column cleared from every other row. Returns `M` and whether every pivot was
+    positive (else the matrix was not positive definite).
     """
-    m = A.shape[-1]
-    M = jnp.concatenate([A, B], axis=-1)
 
     def pivot(k, carry):
         M, ok = carry
-        row = lax.dynamic_index_in_dim(M, k, axis=-2, keepdims=False)  # (..., m + r)
+        row = lax.dynamic_index_in_dim(M, k, axis=-2, keepdims=False)  # (..., c)
         piv = lax.dynamic_index_in_dim(row, k, axis=-1, keepdims=False)
         ok = ok & (piv > 0)
         row = row / piv[..., None]
@@ -225,39 +220,56 @@ def _spd_solve(A, B):
         M = M - col[..., :, None] * row[..., None, :]
         return lax.dynamic_update_index_in_dim(M, row, k, axis=-2), ok
 
-    M, ok = lax.fori_loop(0, m, pivot, (M, jnp.ones(A.shape[:-2], bool)))
+    return lax.fori_loop(start, stop, pivot, (M, jnp.ones(M.shape[:-2], bool)))
+
+
+def _spd_solve(A, B):
+    """`A^-1 B` for symmetric positive definite `A (..., m, m)`, `B (..., m, r)`, by Gauss-Jordan
+    elimination without pivoting (stable for SPD matrices); NaN where `A` is not positive definite.
+
+    Written out rather than LAPACK's Cholesky and triangular solves: those cost about 0.3 s of
+    lowering on their first use in a process and 0.1-0.2 s of compilation each, all of it part of
+    the first calibration; this loop compiles to three small kernels and is as fast on these sizes.
+    """
+    m = A.shape[-1]
+    M, ok = _eliminate(jnp.concatenate([A, B], axis=-1), 0, m)
     return jnp.where(ok[..., None, None], M[..., m:], jnp.nan)
 
 
-def _solve_damped(U, V, W, ga, gb, lam):
-    """Step of `(A + lam diag(A)) h = -g` by the Schur complement on the per-view blocks.
+def _step(G, n, mask, lam):
+    """The damped step `(A + lam diag(A)) h = -g` and its predicted decrease `-2 h.g - h.A h`, from
+    the per-view products `G`, by the Schur complement on the per-view blocks.
 
-    A damped system that is not positive definite gives a non-finite step (`_spd_solve`'s NaN),
-    which the caller rejects, raising the damping.
+    Each view's pose pivots are eliminated from its own augmented system `[A_i | -g_i]` (one batched
+    Gauss-Jordan pass: its shared rows become that view's share of the Schur complement `S` and of
+    its right-hand side, its pose rows give the pose step once the shared step is known); then `S`
+    (damped on the diagonal of the summed shared block) is solved. Fixed shared parameters have
+    their rows and columns cleared and a unit diagonal, so their step is 0. A damped system that is
+    not positive definite gives a non-finite step, which the caller rejects, raising the damping.
     """
+    nv, m = G.shape[0], G.shape[-1] - 1
+    fm = jnp.concatenate([mask, jnp.ones(m - n, mask.dtype)])
+    A = G[:, :m, :m] * fm[:, None] * fm[None, :]
+    g = G[:, :m, m] * fm
+    dA = _diagonal(A)  # (V, m)
     # A floor on the damping diagonal keeps a parameter with a zero column (unobservable) finite.
-    dU, dV = _diagonal(U), _diagonal(V)
-    p = V.shape[-1]
-    Ud = U + _diag_matrix(lam * jnp.maximum(dU, 1e-12 * jnp.max(dU)))
-    Vd = V + (lam * jnp.maximum(dV, 1e-12 * jnp.max(dV, axis=-1, keepdims=True)))[..., None] * (
-        jnp.eye(p, dtype=V.dtype))
-    # One batched solve gives V_i^-1 W_i^T and V_i^-1 gb_i together.
-    Z = _spd_solve(Vd, jnp.concatenate([jnp.swapaxes(W, -1, -2), gb[..., None]], -1))
-    YT, Vg = Z[..., :-1], Z[..., -1]  # (V, p, n), (V, p)
-    S = Ud - jnp.einsum("vip,vpj->ij", W, YT)
-    b = -ga + jnp.einsum("vip,vp->i", W, Vg)
+    dV = dA[:, n:]
+    dampV = lam * jnp.maximum(dV, 1e-12 * jnp.max(dV, axis=-1, keepdims=True))
+    Ad = A + _diag_matrix(jnp.concatenate([jnp.zeros((nv, n), A.dtype), dampV], axis=-1))
+    M, ok = _eliminate(jnp.concatenate([Ad, -g[..., None]], axis=-1), n, m)
+    dU = jnp.sum(dA[:, :n], 0)
+    S = jnp.sum(M[:, :n, :n], 0) + _diag_matrix(lam * jnp.maximum(dU, 1e-12 * jnp.max(dU))
+                                                + (1.0 - mask))
+    b = jnp.sum(M[:, :n, m], 0)
     # Jacobi scaling: the shared block mixes pixels and dimensionless distortion coefficients.
     d = jnp.sqrt(jnp.maximum(_diagonal(S), jnp.finfo(S.dtype).tiny))
     ha = _spd_solve(S / d[:, None] / d[None, :], (b / d)[:, None])[:, 0] / d
-    hb = -Vg - jnp.einsum("vpi,i->vp", YT, ha)
-    return ha, hb
-
-
-def _predicted(U, V, W, ga, gb, ha, hb):
-    """Decrease of the Gauss-Newton model of the cost: `-2 h.g - h.A h`."""
-    Aha = U @ ha + jnp.einsum("vip,vp->i", W, hb)
-    Ahb = jnp.einsum("vip,i->vp", W, ha) + jnp.einsum("vpq,vq->vp", V, hb)
-    return -2.0 * (ha @ ga + jnp.sum(hb * gb)) - (ha @ Aha + jnp.sum(hb * Ahb))
+    hb = M[:, n:, m] - M[:, n:, :n] @ ha
+    hb = jnp.where(ok[:, None], hb, jnp.nan)
+    h = jnp.concatenate([jnp.broadcast_to(ha, (nv, n)), hb], axis=-1)  # (V, m): each view's [ha, hb]
+    # sum over views of h_i.A_i h_i is the whole quadratic form: the shared block is their sum.
+    pred = -jnp.sum(2.0 * h * g + h * jnp.einsum("vij,vj->vi", A, h))
+    return ha, hb, pred
 
 
 def _gscaled(G, n, cost, mask):
@@ -289,14 +301,10 @@ def _lm(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xtol, f
     zeros = lambda *s: jnp.zeros(s, f)
     # The residuals' shape from one view's residual function: far cheaper to trace than the blocks.
     P, k = jax.eval_shape(fn, shared0, views0[0], jax.tree.map(lambda x: x[0], data)).shape
-    Umask = mask[:, None] * mask[None, :]
 
     def body(st):
         a, b, cost, G, E, lam, nu, it, stop, first, cost0 = st
-        U, V, W, ga, gb = _split(G, n)
-        Um, Wm, gam = U * Umask + _diag_matrix(1.0 - mask), W * mask[None, :, None], ga * mask
-        ha, hb = _solve_damped(Um, V, Wm, gam, gb, lam)
-        pred = _predicted(Um, V, Wm, gam, gb, ha, hb)
+        ha, hb, pred = _step(G, n, mask, lam)
         # One reduction per test: a NaN or an infinity anywhere makes the sum non-finite.
         step_ok = jnp.isfinite(pred + jnp.sum(ha) + jnp.sum(hb))
         ha, hb = jnp.where(first, 0.0, ha), jnp.where(first, 0.0, hb)

@@ -52,7 +52,8 @@ def test_matches_opencv_rms_and_parameters(views):
     np.testing.assert_allclose(C[:n, :n], res.covariance, rtol=1e-9, atol=1e-18)
     std_pose = np.sqrt(np.diag(C)[n:]).reshape(-1, 6)
     np.testing.assert_allclose(std_pose, res.std_extrinsics, rtol=1e-9)
-    assert np.allclose(C, C.T, rtol=0, atol=1e-12 * np.abs(C).max())
+    scale = np.sqrt(np.outer(np.diag(C), np.diag(C)))  # symmetric to rounding, as correlations
+    assert np.all(np.abs(C - C.T) <= 1e-9 * scale + 1e-300)
 
 
 @pytest.mark.parametrize("fix,flags", [
