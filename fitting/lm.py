@@ -220,7 +220,9 @@ def _eliminate(M, start, stop):
         M = M - col[..., :, None] * row[..., None, :]
         return lax.dynamic_update_index_in_dim(M, row, k, axis=-2), ok
 
-    return lax.fori_loop(start, stop, pivot, (M, jnp.ones(M.shape[:-2], bool)))
+    # Two pivots per pass: half the loop's own overhead (a pass costs more than the arithmetic of a
+    # pivot on these sizes) for little more to compile.
+    return lax.fori_loop(start, stop, pivot, (M, jnp.ones(M.shape[:-2], bool)), unroll=2)
 
 
 def _spd_solve(A, B):
