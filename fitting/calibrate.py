@@ -194,8 +194,8 @@ def rotation_and_left_jacobian(rvec: Float[Array, "*b 3"]) -> tuple[Array, Array
     z = jnp.zeros_like(t2)
     K = jnp.stack([jnp.stack([z, -r2, r1], -1), jnp.stack([r2, z, -r0], -1),
                    jnp.stack([-r1, r0, z], -1)], -2)
-    K2 = rvec[..., :, None] * rvec[..., None, :] - t2[..., None, None] * jnp.eye(3, dtype=rvec.dtype)
     eye = jnp.eye(3, dtype=rvec.dtype)
+    K2 = rvec[..., :, None] * rvec[..., None, :] - t2[..., None, None] * eye
     R = eye + a[..., None, None] * K + b[..., None, None] * K2
     Jl = eye + b[..., None, None] * K + c[..., None, None] * K2
     return R, Jl

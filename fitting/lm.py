@@ -295,8 +295,7 @@ def _lm(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xtol, f
     The model is evaluated at one place only, the trial point of each pass (the first pass
     evaluates the initial point with a zero step and always accepts it), so that the program holds
     one copy of the model and its Jacobian: compile time is part of the first calibration. One pass
-    per iteration, with no transfer to the host: at 15 views an iteration costs about a third of
-    what a host-driven loop around a compiled evaluation did.
+    per iteration, with no transfer to the host (see the module docstring for what that saved).
     """
     n, (nv, p) = shared0.shape[0], views0.shape
     f = shared0.dtype
