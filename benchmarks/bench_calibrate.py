@@ -47,7 +47,8 @@ print(json.dumps(dict(wall=time.perf_counter() - t0, cpu=time.process_time() - c
 def _timed(f):
     # A pause before each timed call: OpenCV's worker threads keep spinning for a while after a
     # call returns, and on a 2-core machine they would steal the CPU from whatever is timed next
-    # (diffcam's wall time at 15 views went from 7 to 12 ms that way, its CPU time unchanged).
+    # (in consecutive runs, diffcam's wall time at 15 views was 12.0 ms without the pause and 8.8 ms
+    # with it, its CPU time 7-9 ms in both).
     time.sleep(0.05)
     t0, c0 = time.perf_counter(), time.process_time()
     out = f()
