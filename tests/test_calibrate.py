@@ -175,8 +175,6 @@ def test_bad_input():
 def test_start_behind_the_camera_is_non_finite():
     # A start with the board behind the camera: the residuals are NaN (as the projection gives them),
     # the solver reports a non-finite start, and nothing is silently finite.
-    import jax.numpy as jnp  # noqa: F401 (x64 is set by the conftest)
-
     from fitting import lm
     from fitting.calibrate import DISTORTIONS, CameraModel, pad_views
 
