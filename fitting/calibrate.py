@@ -122,7 +122,6 @@ class CameraModel:
         """
         X, uv, tie = data
         tie = tie[0]  # one camera: the same aspect-ratio tie for every view (as calibrate_camera sets)
-        nv, P = X.shape[:2]
         R, Jl = rotation_and_left_jacobian(poses[:, :3])
         t = poses[:, 3:]
         live = jnp.all(jnp.isfinite(a))
@@ -416,10 +415,15 @@ def _schur_cov(U, V, W, mask, s2):
     return cov, rcond, Vinv
 
 
+def _vinv_wt(Vinv, W, mask):
+    """`V_i^-1 W_i^T (V, p, n)` with the fixed shared parameters' columns zero."""
+    return Vinv @ np.swapaxes(W * mask[None, :, None], 1, 2)
+
+
 def pose_covariance(Vinv, W, mask, cov, s2):
     """Per-view pose covariances `sigma^2 V_i^-1 + V_i^-1 W_i^T cov W_i V_i^-1`, `cov` that of the
     shared block (fixed parameters masked out)."""
-    G = Vinv @ np.swapaxes(W * mask[None, :, None], 1, 2)  # V_i^-1 W_i^T
+    G = _vinv_wt(Vinv, W, mask)
     return s2 * Vinv + G @ cov @ np.swapaxes(G, 1, 2)
 
 
@@ -427,7 +431,7 @@ def _full_covariance(U, V, W, mask, s2):
     n, p, nv = U.shape[0], V.shape[-1], V.shape[0]
     cov_a, _, Vinv = _schur_cov(U, V, W, mask, s2)
     Sinv = cov_a / s2
-    G = Vinv @ np.swapaxes(W * mask[None, :, None], 1, 2)  # V_i^-1 W_i^T, (V, p, n)
+    G = _vinv_wt(Vinv, W, mask)
     out = np.zeros((n + p * nv, n + p * nv))
     out[:n, :n] = Sinv
     out[n:, :n] = -(G @ Sinv).reshape(p * nv, n)
@@ -592,26 +596,26 @@ def calibrate_camera(
     a0, poses0, K0, method = _initial_shared(model, tie, fixed, obj, img, size, camera_matrix,
                                              dist_coeffs)
     X, uv, w = pad_views(obj, img)
-    with jax.enable_x64(True):  # float64 whatever the caller's setting
-        data = (X, uv, np.full(len(X), float(tie)))
-        solve = lambda a, p, w: lm.structured_lm(
-            model, a, p, data, w, mask=mask, loss=loss, loss_scale=loss_scale, max_iter=max_iter,
-            xtol=xtol, ftol=ftol, gtol=gtol)
-        sol = solve(a0, poses0, w)
-        rejected: list = []
-        if reject_outliers is not None:
-            for _ in range(5):
-                e = sol.residuals
-                en = np.linalg.norm(e, axis=-1)
-                used = w > 0
-                sig = 1.4826 * np.median(np.abs(e[used]))
-                out = used & (en > reject_outliers * max(sig, 1e-12))
-                if not out.any():
-                    break
-                w = np.where(out, 0.0, w)
-                rejected += [(int(i), int(j)) for i, j in zip(*np.nonzero(out))]
-                sol = solve(sol.shared, sol.views, w)
-            rejected.sort()
+    # numpy in, numpy out: structured_lm runs in float64 whatever the caller's setting.
+    data = (X, uv, np.full(len(X), float(tie)))
+    solve = lambda a, p, w: lm.structured_lm(
+        model, a, p, data, w, mask=mask, loss=loss, loss_scale=loss_scale, max_iter=max_iter,
+        xtol=xtol, ftol=ftol, gtol=gtol)
+    sol = solve(a0, poses0, w)
+    rejected: list = []
+    if reject_outliers is not None:
+        for _ in range(5):
+            e = sol.residuals
+            en = np.linalg.norm(e, axis=-1)
+            used = w > 0
+            sig = 1.4826 * np.median(np.abs(e[used]))
+            out = used & (en > reject_outliers * max(sig, 1e-12))
+            if not out.any():
+                break
+            w = np.where(out, 0.0, w)
+            rejected += [(int(i), int(j)) for i, j in zip(*np.nonzero(out))]
+            sol = solve(sol.shared, sol.views, w)
+        rejected.sort()
     return _mono_result(model, tie, names, mask, sol, w, [len(o) for o in obj], size, distortion,
                         loss, loss_scale, rejected, K0, method)
 

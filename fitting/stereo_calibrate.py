@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -211,12 +210,10 @@ def stereo_calibrate(
     _, uvr, _ = pad_views(obj, imgr)
     w = np.concatenate([wl, wl], axis=1)
     smodel = StereoModel(model)
-    with jax.enable_x64(True):  # float64 whatever the caller's setting
-        data = (X, uvl, uvr, np.full(len(X), float(tie)))
-        sol = lm.structured_lm(smodel, a0, poses0, data, w, mask=full_mask, loss=loss,
-                               loss_scale=loss_scale, max_iter=max_iter, xtol=xtol, ftol=ftol,
-                               gtol=gtol)
-        sol = jax.tree.map(np.asarray, sol)
+    # numpy in, numpy out: structured_lm runs in float64 whatever the caller's setting.
+    data = (X, uvl, uvr, np.full(len(X), float(tie)))
+    sol = lm.structured_lm(smodel, a0, poses0, data, w, mask=full_mask, loss=loss,
+                           loss_scale=loss_scale, max_iter=max_iter, xtol=xtol, ftol=ftol, gtol=gtol)
     n = model.n
     a = sol.shared
     P = X.shape[1]
