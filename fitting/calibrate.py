@@ -464,46 +464,32 @@ def _camera_matrix_from(a, tie):
 # Initialisation
 
 
-def _initial_shared(model: CameraModel, tie, fixed, obj, img, image_size, camera_matrix,
+def _initial_shared(model: CameraModel, tie, fixed, obj, img, X, uv, w, image_size, camera_matrix,
                     dist_coeffs):
     """Initial shared vector and poses: Zhang (or the fisheye guess), or the caller's camera."""
-    plane_xy, plane_T = zhang.plane_frames(obj)
-    w, h = image_size
+    xy, plane_T = zhang.plane_frames(obj)
+    if plane_T is None:
+        xy = X[..., :2]  # Z = 0 targets: the plane is the target's own
+    else:
+        xy = pad_views([np.c_[p, np.zeros(len(p))] for p in xy], img)[0][..., :2]
+        plane_T = np.stack(plane_T)
+    cfg = {}
     if camera_matrix is not None:
         K0 = np.asarray(camera_matrix, float).reshape(3, 3)
         if not (np.all(np.isfinite(K0)) and K0[0, 0] > 0 and K0[1, 1] > 0):
             raise ValueError(f"camera_matrix must be finite with positive focal lengths, got {K0}")
-        method = "given camera_matrix"
+        mode = "given"
+        cfg = dict(K=K0, check_tilt=not {"fx", "fy"} <= fixed)
     elif model.model == "fisheye":
-        K0 = zhang.fisheye_initial_matrix(image_size)
-        method = "fisheye standard guess (f = max(w, h) / pi, centred)"
+        mode = "fisheye"
+        cfg = dict(check_tilt=not {"fx", "fy"} <= fixed)
     else:
         if {"fx", "fy"} <= fixed:
             raise ValueError("fixing the focal length needs an initial camera_matrix")
-        pp = ((w - 1) / 2, (h - 1) / 2) if {"cx", "cy"} & fixed else None
-        ar = 1.0 if tie else None
-        H = zhang.homographies(plane_xy, img)
-        _check_tilt(H, plane_xy)
-        K0 = zhang.intrinsics_from_homographies(H, image_size, skew="skew" not in fixed,
-                                                principal_point=pp, aspect_ratio=ar)
-        if pp is None and not (0 <= K0[0, 2] <= w and 0 <= K0[1, 2] <= h):
-            # Zhang's principal point is the least stable part of the closed form; a wild one
-            # (few views, strong distortion) is replaced by the centre, as OpenCV initialises.
-            K0 = zhang.intrinsics_from_homographies(H, image_size, skew=False,
-                                                    principal_point=((w - 1) / 2, (h - 1) / 2))
-            method = "Zhang closed form (principal point at the centre)"
-        else:
-            method = "Zhang closed form"
-        if pp is not None:
-            K0[0, 2], K0[1, 2] = pp  # exactly, not through the normalisation round trip
-    if model.model == "fisheye":
-        und = [zhang.fisheye_undistort_guess(K0, p) for p in img]
-        H = zhang.homographies(plane_xy, und)
-    elif camera_matrix is not None:
-        H = zhang.homographies(plane_xy, img)
-    if (camera_matrix is not None or model.model == "fisheye") and not {"fx", "fy"} <= fixed:
-        _check_tilt(H, plane_xy)
-    poses = zhang.poses_from_homographies(K0, H, plane_T)
+        mode = "zhang"
+        cfg = dict(skew="skew" not in fixed, fixed_pp=bool({"cx", "cy"} & fixed),
+                   aspect_ratio=1.0 if tie else None)
+    K0, poses, method = zhang.initial_guess(mode, xy, uv, w, image_size, plane_T=plane_T, **cfg)
     a0 = np.zeros(model.n)
     a0[0] = K0[0, 0]
     a0[1] = K0[1, 1] / K0[0, 0] if tie else K0[1, 1]
@@ -516,15 +502,6 @@ def _initial_shared(model: CameraModel, tie, fixed, obj, img, image_size, camera
         k = min(len(D), model.nd)
         a0[5:5 + k] = D[:k]
     return a0, poses, K0, method
-
-
-def _check_tilt(H, plane_xy):
-    tilt = zhang.board_tilt_ratio(H, plane_xy)
-    if np.max(tilt) < 2e-3:
-        raise zhang.DegenerateViewsError(
-            "degenerate views: every board is (nearly) parallel to the image plane (largest relative "
-            f"depth change across a board {np.max(tilt):.2g}); the focal length is then not "
-            "determined. Tilt the board (by 10-45 degrees) in several views")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -593,9 +570,9 @@ def calibrate_camera(
             f"too few points for the model: {n_points} points give {2 * n_points} equations for "
             f"{n_free} free parameters ({int(mask.sum())} intrinsic + 6 per view); add views or "
             "fix parameters")
-    a0, poses0, K0, method = _initial_shared(model, tie, fixed, obj, img, size, camera_matrix,
-                                             dist_coeffs)
     X, uv, w = pad_views(obj, img)
+    a0, poses0, K0, method = _initial_shared(model, tie, fixed, obj, img, X, uv, w, size,
+                                             camera_matrix, dist_coeffs)
     # numpy in, numpy out: structured_lm runs in float64 whatever the caller's setting.
     data = (X, uv, np.full(len(X), float(tie)))
     solve = lambda a, p, w: lm.structured_lm(

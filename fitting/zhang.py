@@ -13,78 +13,45 @@ homogeneous system well conditioned; K is mapped back afterwards.
 For the fisheye model the standard initialisation of `cv2.fisheye.calibrate` is used instead: focal
 length `max(w, h) / pi`, principal point at the centre, zero distortion, poses from the homographies of
 the points undistorted by that guess.
+
+This runs once per calibration, outside any gradient, in numpy on all views at once (views padded to
+a common point count, padded points weighted 0): its cost is the number of numpy calls, not the
+arithmetic (15 views, 810 points), so the work is arranged in few, batched calls. The same algebra in
+JAX, compiled into the calibration program, ran faster but added over a second of compilation to
+the first calibration.
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
+
+# Below this relative depth change across every board, the boards are parallel to the image plane.
+TILT_MIN = 2e-3
+# Below this ratio of the two smallest singular values of the conic system to its largest, its null
+# space is not one-dimensional.
+CONIC_SV_MIN = 1e-9
 
 
 class DegenerateViewsError(ValueError):
     """The views do not determine the camera (too few, or all boards parallel to the image plane)."""
 
 
-def _normalizer_np(p):
-    """Hartley's normalisation of `(V, N, 2)` points: per view the centroid `c (V, 2)` and the scale
-    `s (V,)` that brings the mean distance to the centroid to sqrt(2)."""
-    c = p.mean(-2)
-    d = np.sqrt(np.sum((p - c[:, None]) ** 2, axis=-1)).mean(-1)
-    return c, np.sqrt(2.0) / np.where(d > 0, d, 1.0)
+# ----------------------------------------------------------------------------------------------
+# Targets
 
 
-def _similarity(c, s, inverse=False):
-    """`(V, 3, 3)` matrices `x -> s (x - c)` (or their inverses `x -> x / s + c`)."""
-    T = np.zeros((len(s), 3, 3))
-    T[:, 0, 0] = T[:, 1, 1] = 1.0 / s if inverse else s
-    T[:, :2, 2] = c if inverse else -s[:, None] * c
-    T[:, 2, 2] = 1.0
-    return T
-
-
-def dlt_homographies(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """Batched normalised DLT, `(V, N, 2) x 2 -> (V, 3, 3)`: `diffcam.homography.find_homography`.
-
-    The same estimate (Hartley normalisation, the null vector of `A^T A`, `H[2, 2] = 1`) in numpy.
-    The initialisation runs once per calibration, outside any gradient, and jit-compiling the JAX
-    version costs over a second of the first calibration's time; the tests check both agree. The
-    null vector comes from the solution with `h9 = 1` refined by two steps of inverse iteration on
-    `A^T A` (each divides the error by the ratio of its two smallest eigenvalues): equal to the
-    eigenvector to rounding, and twice as fast as numpy's batched `eigh` on 9 x 9 matrices.
-    """
-    cs, ss = _normalizer_np(src)
-    cd, sd = _normalizer_np(dst)
-    a = (src - cs[:, None]) * ss[:, None, None]
-    b = (dst - cd[:, None]) * sd[:, None, None]
-    V, N = src.shape[:2]
-    x, y, u, v = a[..., 0], a[..., 1], b[..., 0], b[..., 1]
-    A = np.zeros((V, 2 * N, 9))
-    A[:, :N, 0], A[:, :N, 1], A[:, :N, 2] = -x, -y, -1.0
-    A[:, N:, 3], A[:, N:, 4], A[:, N:, 5] = -x, -y, -1.0
-    A[:, :N, 6], A[:, :N, 7], A[:, :N, 8] = u * x, u * y, u
-    A[:, N:, 6], A[:, N:, 7], A[:, N:, 8] = v * x, v * y, v
-    M = np.swapaxes(A, -1, -2) @ A
-    try:
-        h = np.ones((V, 9, 1))
-        h[:, :8] = np.linalg.solve(M[:, :8, :8], -M[:, :8, 8:])
-        for _ in range(2):
-            h = np.linalg.solve(M, h)
-            h /= np.linalg.norm(h, axis=1, keepdims=True)
-    except np.linalg.LinAlgError:  # exactly singular (rare once `homographies` has checked the views)
-        h = np.linalg.eigh(M)[1][..., :, :1]
-    H = _similarity(cd, sd, inverse=True) @ h.reshape(V, 3, 3) @ _similarity(cs, ss)
-    return H / H[:, 2:, 2:]
-
-
-def plane_frames(object_points: list[np.ndarray]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def plane_frames(object_points: list[np.ndarray]) -> tuple[list[np.ndarray], list[np.ndarray] | None]:
     """Per view, the 2-D coordinates of the (planar) target points and the plane-to-object pose.
 
     Returns `(xy, T)` with `X_object = T[:3, :3] @ [x, y, 0] + T[:3, 3]`. Targets with `Z = 0` (the usual
-    chessboard) get the identity, so their poses are the board's own.
+    chessboard) get the identity, so their poses are the board's own; `T` is None when all have it.
     """
     if len({np.shape(X) for X in object_points}) == 1:
         Xs = np.asarray(object_points, float)
         if Xs.ndim == 3 and Xs.shape[-1] == 3 and np.all(Xs[..., 2] == 0):
-            return list(Xs[..., :2]), [np.eye(4) for _ in range(len(Xs))]
+            return list(Xs[..., :2]), None
     xy, T = [], []
     for i, X in enumerate(object_points):
         X = np.asarray(X, float)
@@ -110,72 +77,161 @@ def plane_frames(object_points: list[np.ndarray]) -> tuple[list[np.ndarray], lis
     return xy, T
 
 
-def _collinearity(points: list[np.ndarray]) -> np.ndarray:
-    """Per view, the ratio of the smaller to the larger principal variance of its 2-D points (0 for
-    collinear points)."""
-    if len({len(p) for p in points}) == 1:  # the usual case: one board, batched
-        groups = [np.stack(points)]
-    else:
-        groups = [p[None] for p in points]
-    out = []
-    for q in groups:
-        q = q - q.mean(1, keepdims=True)
-        a, b, c = (np.sum(q[..., i] * q[..., j], axis=1) for i, j in ((0, 0), (0, 1), (1, 1)))
-        half_tr, det = (a + c) / 2, a * c - b * b
-        root = np.sqrt(np.maximum(half_tr**2 - det, 0.0))
-        out.append(np.where(half_tr > 0, (half_tr - root) / np.where(half_tr > 0, half_tr + root,
-                                                                      1.0), 0.0))
-    return np.concatenate(out)
+def fisheye_initial_matrix(image_size) -> np.ndarray:
+    w, h = image_size
+    f = max(w, h) / np.pi
+    return np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
 
 
-def homographies(plane_xy: list[np.ndarray], image_points: list[np.ndarray]) -> np.ndarray:
-    """`(V, 3, 3)` homographies plane -> image; views with equal point counts are batched together."""
-    for name, pts in (("target", plane_xy), ("image", image_points)):
-        spread = _collinearity(pts)
-        bad = np.flatnonzero(spread < 1e-10)
+def fisheye_undistort_guess(K: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Pixels `(..., 2)` -> pinhole pixels under the zero-coefficient fisheye model (`r = tan(theta_d)`);
+    `K` without skew."""
+    f, c = np.array([K[0, 0], K[1, 1]]), K[:2, 2]
+    x = (uv - c) / f
+    rd = np.sqrt(np.sum(x * x, axis=-1, keepdims=True))
+    th = np.minimum(rd, np.pi / 2 * 0.95)
+    return x * np.where(rd > 1e-12, np.tan(th) / np.maximum(rd, 1e-12), 1.0) * f + c
+
+
+# ----------------------------------------------------------------------------------------------
+# Homographies
+
+
+def _normalise(pts, w):
+    """Hartley's normalisation of `(2, V, P, 2)` point sets (target, image) with `(V, P)` 0/1 weights:
+    the normalised points, the centroids `c (2, V, 2)`, the scales `s (2, V)` (mean distance to the
+    centroid to sqrt(2)) and the scatter matrices `(2, V, 2, 2)` about the centroids."""
+    n = np.sum(w, axis=-1)
+    c = np.einsum("vp,svpd->svd", w, pts) / n[:, None]
+    q = pts - c[:, :, None]
+    scatter = np.swapaxes(q * w[:, :, None], -1, -2) @ q
+    d = np.einsum("vp,svp->sv", w, np.sqrt(np.sum(q * q, axis=-1))) / n
+    s = np.sqrt(2.0) / np.where(d > 0, d, 1.0)
+    return q * s[..., None, None], c, s, scatter
+
+
+def _collinearity(scatter):
+    """Per point set, the ratio of the smaller to the larger principal variance (0 when collinear)."""
+    a, b, c = scatter[..., 0, 0], scatter[..., 0, 1], scatter[..., 1, 1]
+    half_tr, det = (a + c) / 2, a * c - b * b
+    root = np.sqrt(np.maximum(half_tr**2 - det, 0.0))
+    return np.where(half_tr > 0, (half_tr - root) / np.where(half_tr > 0, half_tr + root, 1.0), 0.0)
+
+
+def _check_collinear(scatter):
+    for name, spread in zip(("target", "image"), _collinearity(scatter)):
+        bad = np.flatnonzero(~(spread >= 1e-10))
         if bad.size:
             raise DegenerateViewsError(
                 f"view(s) {bad.tolist()}: the {name} points are (nearly) collinear, which determines "
                 "no homography; remove the view or detect the whole board")
-    H = np.zeros((len(plane_xy), 3, 3))
-    groups: dict[int, list[int]] = {}
-    for i, p in enumerate(plane_xy):
-        groups.setdefault(len(p), []).append(i)
-    for _, idx in groups.items():
-        src = np.stack([plane_xy[i] for i in idx])
-        dst = np.stack([image_points[i] for i in idx])
-        H[idx] = dlt_homographies(src, dst)
-    return H
 
 
-def _v(H, i, j):
-    h = H  # columns h_i = H[:, i]
-    return np.stack([
-        h[:, 0, i] * h[:, 0, j],
-        h[:, 0, i] * h[:, 1, j] + h[:, 1, i] * h[:, 0, j],
-        h[:, 1, i] * h[:, 1, j],
-        h[:, 2, i] * h[:, 0, j] + h[:, 0, i] * h[:, 2, j],
-        h[:, 2, i] * h[:, 1, j] + h[:, 1, i] * h[:, 2, j],
-        h[:, 2, i] * h[:, 2, j],
-    ], axis=-1)
+def _similarity(c, s, inverse=False):
+    """`(V, 3, 3)` matrices `x -> s (x - c)` (or their inverses `x -> x / s + c`)."""
+    T = np.zeros((len(s), 3, 3))
+    T[:, 0, 0] = T[:, 1, 1] = 1.0 / s if inverse else s
+    T[:, :2, 2] = c if inverse else -s[:, None] * c
+    T[:, 2, 2] = 1.0
+    return T
 
 
-def board_tilt_ratio(H: np.ndarray, plane_xy: list[np.ndarray]) -> np.ndarray:
+def _dlt(a, c, s, w):
+    """Homographies `(V, 3, 3)` from `_normalise`'s output.
+
+    `A^T A` of the DLT rows `[-p, 0, u p]`, `[0, -p, v p]` (`p = [x, y, 1]`,
+    `diffcam.homography.find_homography`) is formed from four weighted moment matrices,
+    `[[S, 0, -S_u], [0, S, -S_v], [-S_u, -S_v, S_uu + S_vv]]` with `S_f = sum w f p p^T`, in one
+    product. Its null vector is the solution with `h9 = 1` refined by two steps of inverse iteration
+    (each divides the error by the ratio of the two smallest eigenvalues): equal to the eigenvector
+    to rounding, and twice as fast as numpy's batched `eigh` on 9 x 9 matrices.
+    """
+    V, P = w.shape
+    p = np.concatenate([a[0], np.ones((V, P, 1))], axis=-1)
+    u, v = a[1, ..., 0], a[1, ..., 1]
+    f = w[..., None] * np.stack([np.ones_like(u), u, v, u * u + v * v], axis=-1)
+    S = (np.swapaxes((f[..., :, None] * p[..., None, :]).reshape(V, P, 12), -1, -2) @ p)
+    S = S.reshape(V, 4, 3, 3)
+    M = np.zeros((V, 9, 9))
+    M[:, :3, :3] = M[:, 3:6, 3:6] = S[:, 0]
+    M[:, :3, 6:] = M[:, 6:, :3] = -S[:, 1]
+    M[:, 3:6, 6:] = M[:, 6:, 3:6] = -S[:, 2]
+    M[:, 6:, 6:] = S[:, 3]
+    try:
+        h = np.ones((V, 9, 1))
+        h[:, :8] = np.linalg.solve(M[:, :8, :8], -M[:, :8, 8:])
+        for _ in range(2):
+            h = np.linalg.solve(M, h)
+            h /= np.linalg.norm(h, axis=1, keepdims=True)
+    except np.linalg.LinAlgError:  # exactly singular (rare once the views are checked)
+        h = np.linalg.eigh(M)[1][..., :, :1]
+    H = _similarity(c[1], s[1], inverse=True) @ h.reshape(V, 3, 3) @ _similarity(c[0], s[0])
+    return H / H[:, 2:, 2:]
+
+
+def dlt_homographies(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Batched normalised DLT, `(V, N, 2) x 2 -> (V, 3, 3)`: `diffcam.homography.find_homography`'s
+    estimate (Hartley normalisation, the null vector of `A^T A`, `H[2, 2] = 1`) in numpy, with
+    optional `(V, N)` 0/1 point weights (padding). The tests check both agree."""
+    src, dst = np.asarray(src, float), np.asarray(dst, float)
+    w = np.ones(src.shape[:-1]) if weights is None else np.asarray(weights, float)
+    a, c, s, _ = _normalise(np.stack([src, dst]), w)
+    return _dlt(a, c, s, w)
+
+
+def board_tilt_ratio(H: np.ndarray, plane_xy: np.ndarray, weights: np.ndarray | None = None
+                     ) -> np.ndarray:
     """Per view, the relative depth variation across the board: the spread of `h31 x + h32 y + h33`
-    over the board's points divided by its mean.
+    over the board's `(V, P, 2)` points divided by its mean.
 
     It is 0 for a board parallel to the image plane (whatever K is) and about `tan(tilt) * size / Z`
     otherwise. When it is ~0 for every view, the focal length is not determined.
     """
-    if len({len(p) for p in plane_xy}) == 1:  # the usual case: one board, batched
-        p = np.stack(plane_xy)
-        w = H[:, 2, 0, None] * p[..., 0] + H[:, 2, 1, None] * p[..., 1] + H[:, 2, 2, None]
-        return (w.max(1) - w.min(1)) / np.abs(w.mean(1))
-    out = np.zeros(len(plane_xy))
-    for i, p in enumerate(plane_xy):
-        w = H[i, 2, 0] * p[:, 0] + H[i, 2, 1] * p[:, 1] + H[i, 2, 2]
-        out[i] = (w.max() - w.min()) / abs(w.mean())
-    return out
+    z = np.einsum("vk,vpk->vp", H[:, 2, :2], plane_xy) + H[:, 2, 2:]
+    if weights is None:
+        return (z.max(1) - z.min(1)) / np.abs(z.mean(1))
+    ok = weights > 0
+    hi, lo = np.where(ok, z, -np.inf).max(1), np.where(ok, z, np.inf).min(1)
+    return (hi - lo) / np.abs(np.sum(weights * z, 1) / np.sum(weights, 1))
+
+
+# ----------------------------------------------------------------------------------------------
+# Camera matrix and poses
+
+_UPPER = (np.array([0, 0, 1, 0, 1, 2]), np.array([0, 1, 1, 2, 2, 2]))
+_HALF_DIAGONAL = np.array([0.5, 1.0, 0.5, 1.0, 1.0, 0.5])
+
+
+def _conic_rows(Hn):
+    """Zhang's constraints `[v_12; v_11 - v_22]` `(2V, 6)` on `b = [B11, B12, B22, B13, B23, B33]`: the
+    upper triangle of the symmetrised outer products of the homographies' first two columns."""
+    h1, h2 = Hn[:, :, 0], Hn[:, :, 1]
+    O = np.stack([h1[:, :, None] * h2[:, None, :],
+                  h1[:, :, None] * h1[:, None, :] - h2[:, :, None] * h2[:, None, :]])
+    O = O + np.swapaxes(O, -1, -2)
+    return (O[..., _UPPER[1], _UPPER[0]] * _HALF_DIAGONAL).reshape(-1, 6)
+
+
+def _check_constraints(n_views, skew, principal_point, aspect_ratio) -> int:
+    """The number of conic components the closed form solves for, after the checks that need no
+    data."""
+    if principal_point is not None:
+        if skew:
+            raise ValueError("a fixed principal point with free skew is not supported by the "
+                             "closed-form initialisation")
+        k = 2 if aspect_ratio is not None else 3
+    elif aspect_ratio is not None:
+        if skew:
+            raise ValueError("a fixed aspect ratio with free skew is not supported by the "
+                             "closed-form initialisation")
+        k = 4
+    else:
+        k = 6 if skew else 5
+    if 2 * n_views < k - 1:
+        raise DegenerateViewsError(
+            f"{n_views} view(s) give {2 * n_views} constraints for {k - 1} unknowns of the camera "
+            "matrix: use more views (at least 3 with free skew, 2 otherwise) or fix more parameters")
+    return k
 
 
 def intrinsics_from_homographies(
@@ -198,49 +254,37 @@ def intrinsics_from_homographies(
 
     **Returns:** the 3x3 camera matrix. Raises `DegenerateViewsError` when the views do not determine it.
     """
+    H = np.asarray(H, float)
+    k = _check_constraints(len(H), skew, principal_point, aspect_ratio)
     w, h = image_size
     s = 1.0 / max(w, h)
-    N = np.array([[s, 0, -s * (w - 1) / 2], [0, s, -s * (h - 1) / 2], [0, 0, 1.0]])
+    ox, oy = (w - 1) / 2, (h - 1) / 2
+    N = np.array([[s, 0, -s * ox], [0, s, -s * oy], [0, 0, 1.0]])
     Hn = N @ H
-    Hn = Hn / np.linalg.norm(Hn.reshape(len(H), -1), axis=1)[:, None, None]
-    A = np.concatenate([_v(Hn, 0, 1), _v(Hn, 0, 0) - _v(Hn, 1, 1)], axis=0)
+    Hn = Hn / np.sqrt(np.sum(Hn * Hn, axis=(1, 2)))[:, None, None]
+    A = _conic_rows(Hn)
     # b = [B11, B12, B22, B13, B23, B33] = P z
-    cols = []
     e = np.eye(6)
     if principal_point is not None:
-        u0, v0 = (N @ np.array([principal_point[0], principal_point[1], 1.0]))[:2]
-        if skew:
-            raise ValueError("a fixed principal point with free skew is not supported by the "
-                             "closed-form initialisation")
+        u0, v0 = s * (principal_point[0] - ox), s * (principal_point[1] - oy)
         if aspect_ratio is not None:
             r2 = aspect_ratio**2
             cols = [e[0] + e[2] / r2 - u0 * e[3] - v0 / r2 * e[4], e[5]]
         else:
             cols = [e[0] - u0 * e[3], e[2] - v0 * e[4], e[5]]
+    elif aspect_ratio is not None:
+        cols = [e[0] + e[2] / aspect_ratio**2, e[3], e[4], e[5]]
+    elif skew:
+        cols = list(e)
     else:
-        if aspect_ratio is not None:
-            if skew:
-                raise ValueError("a fixed aspect ratio with free skew is not supported by the "
-                                 "closed-form initialisation")
-            cols = [e[0] + e[2] / aspect_ratio**2, e[3], e[4], e[5]]
-        elif skew:
-            cols = list(e)
-        else:
-            cols = [e[0], e[2], e[3], e[4], e[5]]
+        cols = [e[0], e[2], e[3], e[4], e[5]]
     P = np.stack(cols, axis=1)
-    M = A @ P
-    k = P.shape[1]
-    if M.shape[0] < k - 1:
-        raise DegenerateViewsError(
-            f"{len(H)} view(s) give {M.shape[0]} constraints for {k - 1} unknowns of the camera "
-            "matrix: use more views (at least 3 with free skew, 2 otherwise) or fix more parameters")
-    _, sv, Vt = np.linalg.svd(M, full_matrices=False)
-    z = Vt[-1]
-    if len(sv) >= k and sv[k - 2] < 1e-9 * sv[0]:
+    _, sv, Vt = np.linalg.svd(A @ P, full_matrices=False)
+    if len(sv) >= k and sv[k - 2] < CONIC_SV_MIN * sv[0]:
         raise DegenerateViewsError(
             "the views do not determine the camera matrix (the homography constraints have a "
             "multi-dimensional null space): tilt the board differently between views")
-    B11, B12, B22, B13, B23, B33 = P @ z
+    B11, B12, B22, B13, B23, B33 = (P @ Vt[-1]).tolist()
     if B11 < 0:
         B11, B12, B22, B13, B23, B33 = -B11, -B12, -B22, -B13, -B23, -B33
     den = B11 * B22 - B12**2
@@ -258,9 +302,88 @@ def intrinsics_from_homographies(
     beta = np.sqrt(lam * B11 / den)
     gamma = -B12 * alpha**2 * beta / lam
     u0 = gamma * v0 / beta - B13 * alpha**2 / lam
-    Kn = np.array([[alpha, gamma, u0], [0, beta, v0], [0, 0, 1.0]])
-    K = np.linalg.inv(N) @ Kn
-    return K / K[2, 2]
+    # K = N^-1 Kn, written out (N scales by s and shifts by the centre).
+    return np.array([[alpha / s, gamma / s, u0 / s + ox], [0, beta / s, v0 / s + oy], [0, 0, 1.0]])
+
+
+def poses_from_homographies(K, H, plane_T=None) -> np.ndarray:
+    """`(V, 6)` poses `[rvec, tvec]` from `H ~ K [r1 r2 t]`, rotations projected onto SO(3).
+
+    With `plane_T` (`(V, 4, 4)`, from `plane_frames`), the poses are of the object frame rather than
+    the plane's.
+    """
+    M = np.linalg.solve(K, H)
+    n = np.linalg.norm(M[:, :, :2], axis=1)
+    lam = 2.0 / (n[:, 0] + n[:, 1])
+    lam = np.where(M[:, 2, 2] < 0, -lam, lam)  # the board must lie in front of the camera
+    R = M * lam[:, None, None]
+    t = R[:, :, 2].copy()
+    R[:, :, 2] = np.cross(R[:, :, 0], R[:, :, 1])
+    U, _, Vt = np.linalg.svd(R)
+    U[:, :, 2] *= np.linalg.det(U @ Vt)[:, None]
+    R = U @ Vt
+    if plane_T is not None:
+        # X_cam = R (Rp^T (X_obj - tp)) + t
+        Tp = np.asarray(plane_T)
+        R = R @ np.swapaxes(Tp[:, :3, :3], -1, -2)
+        t = t - np.einsum("vij,vj->vi", R, Tp[:, :3, 3])
+    return np.concatenate([rodrigues_np(R), t], axis=1)
+
+
+# ----------------------------------------------------------------------------------------------
+# The whole initialisation
+
+
+class InitialGuess(NamedTuple):
+    K: np.ndarray  # (3, 3) initial camera matrix
+    poses: np.ndarray  # (V, 6) initial [rvec, tvec]
+    method: str  # how K was found
+
+
+def initial_guess(mode: str, plane_xy, image_points, weights, image_size, *, K=None, plane_T=None,
+                  skew=False, fixed_pp=False, aspect_ratio=None, check_tilt=True) -> InitialGuess:
+    """Initial camera matrix and poses from views padded to `(V, P, 2)` plane and image points with
+    `(V, P)` 0/1 weights; raises `DegenerateViewsError` for views that cannot determine them.
+
+    `mode`: `"zhang"` (the closed form; `skew`, `fixed_pp` (at the image centre) and `aspect_ratio`
+    as in `intrinsics_from_homographies`; a principal point outside the image is replaced by the
+    centre, as OpenCV initialises), `"given"` (`K`) or `"fisheye"` (the standard guess).
+    `check_tilt`: whether boards all parallel to the image plane are an error.
+    """
+    a, c, s, scatter = _normalise(np.stack([plane_xy, image_points]), weights)
+    _check_collinear(scatter)
+    if mode == "fisheye":
+        K = fisheye_initial_matrix(image_size)
+        a, c, s, _ = _normalise(np.stack([plane_xy, fisheye_undistort_guess(K, image_points)]),
+                                weights)
+    H = _dlt(a, c, s, weights)
+    if check_tilt:
+        tilt = board_tilt_ratio(H, plane_xy, weights)
+        if np.max(tilt) < TILT_MIN:
+            raise DegenerateViewsError(
+                "degenerate views: every board is (nearly) parallel to the image plane (largest "
+                f"relative depth change across a board {np.max(tilt):.2g}); the focal length is "
+                "then not determined. Tilt the board (by 10-45 degrees) in several views")
+    method = {"given": "given camera_matrix", "zhang": "Zhang closed form",
+              "fisheye": "fisheye standard guess (f = max(w, h) / pi, centred)"}[mode]
+    if mode == "zhang":
+        w, h = image_size
+        centre = ((w - 1) / 2, (h - 1) / 2)
+        K = intrinsics_from_homographies(H, image_size, skew=skew,
+                                         principal_point=centre if fixed_pp else None,
+                                         aspect_ratio=aspect_ratio)
+        if fixed_pp:
+            K[0, 2], K[1, 2] = centre  # exactly, not through the normalisation round trip
+        elif not (0 <= K[0, 2] <= w and 0 <= K[1, 2] <= h):
+            # Zhang's principal point is the least stable part of the closed form; a wild one
+            # (few views, strong distortion) is replaced by the centre, as OpenCV initialises.
+            K = intrinsics_from_homographies(H, image_size, principal_point=centre)
+            method = "Zhang closed form (principal point at the centre)"
+    return InitialGuess(K, poses_from_homographies(K, H, plane_T), method)
+
+
+# ----------------------------------------------------------------------------------------------
+# numpy rotation helpers
 
 
 def rodrigues_np(R: np.ndarray) -> np.ndarray:
@@ -305,40 +428,3 @@ def rotation_np(r: np.ndarray) -> np.ndarray:
     return np.eye(3) + a[..., None, None] * K + b[..., None, None] * (K @ K)
 
 
-def poses_from_homographies(K, H, plane_T=None) -> np.ndarray:
-    """`(V, 6)` poses `[rvec, tvec]` from `H ~ K [r1 r2 t]`, rotations projected onto SO(3).
-
-    With `plane_T` (from `plane_frames`), the poses are of the object frame rather than the plane's.
-    """
-    M = np.linalg.solve(K, H)
-    lam = 2.0 / (np.linalg.norm(M[:, :, 0], axis=-1) + np.linalg.norm(M[:, :, 1], axis=-1))
-    lam = np.where(M[:, 2, 2] < 0, -lam, lam)  # the board must lie in front of the camera
-    r1, r2, t = (lam[:, None] * M[:, :, j] for j in range(3))
-    R = np.stack([r1, r2, np.cross(r1, r2)], axis=-1)
-    U, _, Vt = np.linalg.svd(R)
-    D = np.ones((len(H), 3))
-    D[:, 2] = np.linalg.det(U @ Vt)
-    R = (U * D[:, None, :]) @ Vt
-    if plane_T is not None:
-        # X_cam = R (Rp^T (X_obj - tp)) + t
-        Tp = np.asarray(plane_T)
-        Rp, tp = Tp[:, :3, :3], Tp[:, :3, 3]
-        R = R @ np.swapaxes(Rp, -1, -2)
-        t = t - np.einsum("vij,vj->vi", R, tp)
-    return np.concatenate([rodrigues_np(R), t], axis=1)
-
-
-def fisheye_initial_matrix(image_size) -> np.ndarray:
-    w, h = image_size
-    f = max(w, h) / np.pi
-    return np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
-
-
-def fisheye_undistort_guess(K: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Pixels -> pinhole pixels under the zero-coefficient fisheye model (`r = tan(theta_d)`)."""
-    x = np.linalg.solve(K, np.concatenate([uv, np.ones((len(uv), 1))], 1).T).T[:, :2]
-    rd = np.linalg.norm(x, axis=1)
-    th = np.minimum(rd, np.pi / 2 * 0.95)
-    scale = np.where(rd > 1e-12, np.tan(th) / np.maximum(rd, 1e-12), 1.0)
-    xu = x * scale[:, None]
-    return (K[:2, :2] @ xu.T).T + K[:2, 2]

@@ -137,12 +137,44 @@ def test_homographies_match_diffcam_and_zhang_recovers_truth():
     H = dlt_homographies(src, dst)
     Hj = np.asarray(jax.jit(jax.vmap(find_homography))(src, dst))
     np.testing.assert_allclose(H, Hj, rtol=1e-6, atol=1e-9)
+    # Views padded to a common count with weight-0 points give the same homographies.
+    src5, dst5 = src.copy(), dst.copy()
+    src5[1, 40:], dst5[1, 40:] = src5[1, 0], dst5[1, 0] + 50.0  # padding: repeated, and wrong
+    wts = np.ones(src.shape[:2])
+    wts[1, 40:] = 0.0
+    Hp = dlt_homographies(src5, dst5, wts)
+    np.testing.assert_allclose(Hp[1], np.asarray(find_homography(src[1, :40], dst[1, :40])),
+                               rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(np.delete(Hp, 1, 0), np.delete(H, 1, 0), rtol=1e-12, atol=1e-12)
     K = intrinsics_from_homographies(H, SIZE, skew=True)
     np.testing.assert_allclose(K, K_TRUE, atol=0.05)  # float32 rounding of the corners only
     poses = poses_from_homographies(K_TRUE, H)
     for (r, t), p in zip(synthetic_poses(5, seed=3, D=np.zeros(5)), poses, strict=True):
         np.testing.assert_allclose(p[:3], r, atol=1e-4)
         np.testing.assert_allclose(p[3:], t, rtol=1e-4)
+
+
+def test_initialisation_paths(views):
+    # A planar target that is not at Z = 0 (the plane is found, poses are of the object frame), and
+    # a closed form whose principal point falls outside the image (three views, strong distortion:
+    # replaced by the centre, as OpenCV initialises): both reach OpenCV's minimum.
+    obj, img = views
+    Rt, _ = cv2.Rodrigues(np.array([0.3, -0.2, 0.1]))
+    tilted = [o @ Rt.T + np.array([10.0, -5.0, 20.0]) for o in obj]
+    ref, res = calibrate_camera(obj, img, SIZE), calibrate_camera(tilted, img, SIZE)
+    assert res.converged, res.reason
+    assert abs(res.rms - ref.rms) <= 1e-9
+    np.testing.assert_allclose(res.camera_matrix, ref.camera_matrix, rtol=1e-8)
+    # Two starts stop at the same minimum to within the stopping tolerances (k2 moves ~1e-7).
+    np.testing.assert_allclose(res.dist_coeffs, ref.dist_coeffs, atol=1e-6)
+    R0, _ = cv2.Rodrigues(ref.rvecs[4])
+    R1, _ = cv2.Rodrigues(res.rvecs[4])
+    np.testing.assert_allclose(R1, R0 @ Rt.T, atol=1e-8)
+    obj3, img3 = synthetic_views(3, seed=5, D=np.array([-0.45, 0.2, 0.0, 0.0, 0.0]), noise=0.3)
+    res = calibrate_camera(obj3, img3, SIZE)
+    assert "centre" in res.init_method
+    rms, *_ = cv2.calibrateCamera(f32(obj3), f32(img3), SIZE, None, None, criteria=TIGHT)
+    assert res.converged and abs(res.rms - rms) <= 1e-6
 
 
 def test_bad_input():
