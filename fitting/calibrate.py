@@ -479,7 +479,7 @@ def _initial_shared(model: CameraModel, tie, fixed, obj, img, X, uv, w, image_si
         if not (np.all(np.isfinite(K0)) and K0[0, 0] > 0 and K0[1, 1] > 0):
             raise ValueError(f"camera_matrix must be finite with positive focal lengths, got {K0}")
         mode = "given"
-        cfg = dict(K=K0, check_tilt=not {"fx", "fy"} <= fixed)
+        cfg = dict(K=K0, fisheye=model.model == "fisheye", check_tilt=not {"fx", "fy"} <= fixed)
     elif model.model == "fisheye":
         mode = "fisheye"
         cfg = dict(check_tilt=not {"fx", "fy"} <= fixed)

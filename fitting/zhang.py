@@ -47,19 +47,21 @@ def plane_frames(object_points: list[np.ndarray]) -> tuple[list[np.ndarray], lis
     """Per view, the 2-D coordinates of the (planar) target points and the plane-to-object pose.
 
     Returns `(xy, T)` with `X_object = T[:3, :3] @ [x, y, 0] + T[:3, 3]`. Targets with `Z = 0` (the usual
-    chessboard) get the identity, so their poses are the board's own; `T` is None when all have it.
+    chessboard) get the identity, so their poses are the board's own; `T` is None when every
+    target has `Z = 0`.
     """
     if len({np.shape(X) for X in object_points}) == 1:
         Xs = np.asarray(object_points, float)
         if Xs.ndim == 3 and Xs.shape[-1] == 3 and np.all(Xs[..., 2] == 0):
             return list(Xs[..., :2]), None
-    xy, T = [], []
+    xy, T, flat = [], [], True
     for i, X in enumerate(object_points):
         X = np.asarray(X, float)
         if np.all(X[:, 2] == 0):
             xy.append(X[:, :2])
             T.append(np.eye(4))
             continue
+        flat = False
         c = X.mean(0)
         _, s, Vt = np.linalg.svd(X - c)
         if s[2] > 1e-9 * max(s[0], 1e-300):
@@ -75,7 +77,7 @@ def plane_frames(object_points: list[np.ndarray]) -> tuple[list[np.ndarray], lis
         Ti[:3, :3] = R.T
         Ti[:3, 3] = c
         T.append(Ti)
-    return xy, T
+    return xy, None if flat else T
 
 
 def fisheye_initial_matrix(image_size) -> np.ndarray:
@@ -85,13 +87,16 @@ def fisheye_initial_matrix(image_size) -> np.ndarray:
 
 
 def fisheye_undistort_guess(K: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Pixels `(..., 2)` -> pinhole pixels under the zero-coefficient fisheye model (`r = tan(theta_d)`);
-    `K` without skew."""
-    f, c = np.array([K[0, 0], K[1, 1]]), K[:2, 2]
-    x = (uv - c) / f
-    rd = np.sqrt(np.sum(x * x, axis=-1, keepdims=True))
+    """Pixels `(..., 2)` -> pinhole pixels under the zero-coefficient fisheye model
+    (`r = tan(theta_d)`)."""
+    fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+    y = (uv[..., 1] - cy) / fy
+    x = (uv[..., 0] - cx - s * y) / fx
+    rd = np.sqrt(x * x + y * y)
     th = np.minimum(rd, np.pi / 2 * 0.95)
-    return x * np.where(rd > 1e-12, np.tan(th) / np.maximum(rd, 1e-12), 1.0) * f + c
+    scale = np.where(rd > 1e-12, np.tan(th) / np.maximum(rd, 1e-12), 1.0)
+    x, y = x * scale, y * scale
+    return np.stack([fx * x + s * y + cx, fy * y + cy], axis=-1)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -342,19 +347,23 @@ class InitialGuess(NamedTuple):
 
 
 def initial_guess(mode: str, plane_xy, image_points, weights, image_size, *, K=None, plane_T=None,
-                  skew=False, fixed_pp=False, aspect_ratio=None, check_tilt=True) -> InitialGuess:
+                  skew=False, fixed_pp=False, aspect_ratio=None, fisheye=False, check_tilt=True
+                  ) -> InitialGuess:
     """Initial camera matrix and poses from views padded to `(V, P, 2)` plane and image points with
     `(V, P)` 0/1 weights; raises `DegenerateViewsError` for views that cannot determine them.
 
     `mode`: `"zhang"` (the closed form; `skew`, `fixed_pp` (at the image centre) and `aspect_ratio`
     as in `intrinsics_from_homographies`; a principal point outside the image is replaced by the
     centre, as OpenCV initialises), `"given"` (`K`) or `"fisheye"` (the standard guess).
-    `check_tilt`: whether boards all parallel to the image plane are an error.
+    `fisheye`: the points are undistorted by `fisheye_undistort_guess` before the homographies (always
+    in the `"fisheye"` mode). `check_tilt`: whether boards all parallel to the image plane are an
+    error.
     """
     a, c, s, scatter = _normalise(np.stack([plane_xy, image_points]), weights)
     _check_collinear(scatter)
     if mode == "fisheye":
-        K = fisheye_initial_matrix(image_size)
+        K, fisheye = fisheye_initial_matrix(image_size), True
+    if fisheye:
         a, c, s, _ = _normalise(np.stack([plane_xy, fisheye_undistort_guess(K, image_points)]),
                                 weights)
     H = _dlt(a, c, s, weights)
@@ -378,7 +387,8 @@ def initial_guess(mode: str, plane_xy, image_points, weights, image_size, *, K=N
         elif not (0 <= K[0, 2] <= w and 0 <= K[1, 2] <= h):
             # Zhang's principal point is the least stable part of the closed form; a wild one
             # (few views, strong distortion) is replaced by the centre, as OpenCV initialises.
-            K = intrinsics_from_homographies(H, image_size, principal_point=centre)
+            K = intrinsics_from_homographies(H, image_size, principal_point=centre,
+                                             aspect_ratio=aspect_ratio)
             method = "Zhang closed form (principal point at the centre)"
     return InitialGuess(K, poses_from_homographies(K, H, plane_T), method)
 

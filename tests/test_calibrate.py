@@ -175,6 +175,35 @@ def test_initialisation_paths(views):
     assert "centre" in res.init_method
     rms, *_ = cv2.calibrateCamera(f32(obj3), f32(img3), SIZE, None, None, criteria=TIGHT)
     assert res.converged and abs(res.rms - rms) <= 1e-6
+    # The fallback keeps a fixed aspect ratio at 1.
+    obj3, img3 = synthetic_views(3, seed=6, D=np.array([0.4, 0.0, 0.0, 0.0, 0.0]), noise=0.3)
+    res = calibrate_camera(obj3, img3, SIZE, fix=("aspect_ratio",))
+    assert "centre" in res.init_method
+    K = res.camera_matrix
+    np.testing.assert_allclose(K[1, 1], K[0, 0], rtol=1e-12)
+
+
+def test_fisheye_initial_poses_from_a_given_camera():
+    # Fisheye views start from the homographies of the points undistorted by the camera guess,
+    # whether the guess is the standard one or the caller's (here the same matrix).
+    from fitting import zhang
+
+    obj, img = synthetic_views(4, seed=3, D=np.zeros(5))
+    X, uv = np.stack(obj), np.stack(img)
+    w = np.ones(X.shape[:2])
+    std = zhang.initial_guess("fisheye", X[..., :2], uv, w, SIZE)
+    given = zhang.initial_guess("given", X[..., :2], uv, w, SIZE, K=std.K, fisheye=True)
+    pinhole = zhang.initial_guess("given", X[..., :2], uv, w, SIZE, K=std.K)
+    np.testing.assert_allclose(given.poses, std.poses, rtol=1e-12, atol=1e-12)
+    assert np.abs(pinhole.poses - std.poses).max() > 1e-3
+    # With skew, the undistortion inverts the whole camera matrix.
+    Ks = std.K.copy()
+    Ks[0, 1] = 5.0
+    ref = np.linalg.solve(Ks, np.c_[uv[0], np.ones(len(uv[0]))].T).T[:, :2]
+    r = np.linalg.norm(ref, axis=1, keepdims=True)
+    ref = ref * np.tan(np.minimum(r, np.pi / 2 * 0.95)) / r
+    np.testing.assert_allclose(zhang.fisheye_undistort_guess(Ks, uv[0]),
+                               ref @ Ks[:2, :2].T + Ks[:2, 2], rtol=1e-12)
 
 
 def test_bad_input():
