@@ -473,7 +473,6 @@ def _initial_shared(model: CameraModel, tie, fixed, obj, img, X, uv, w, image_si
     else:
         xy = pad_views([np.c_[p, np.zeros(len(p))] for p in xy], img)[0][..., :2]
         plane_T = np.stack(plane_T)
-    cfg = {}
     if camera_matrix is not None:
         K0 = np.asarray(camera_matrix, float).reshape(3, 3)
         if not (np.all(np.isfinite(K0)) and K0[0, 0] > 0 and K0[1, 1] > 0):

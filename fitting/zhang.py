@@ -359,6 +359,8 @@ def initial_guess(mode: str, plane_xy, image_points, weights, image_size, *, K=N
     in the `"fisheye"` mode). `check_tilt`: whether boards all parallel to the image plane are an
     error.
     """
+    if mode not in ("zhang", "given", "fisheye") or (mode == "given" and K is None):
+        raise ValueError(f"mode must be 'zhang', 'fisheye' or 'given' (with K), got {mode!r}")
     a, c, s, scatter = _normalise(np.stack([plane_xy, image_points]), weights)
     _check_collinear(scatter)
     if mode == "fisheye":
