@@ -196,6 +196,8 @@ def test_fisheye_initial_poses_from_a_given_camera():
     pinhole = zhang.initial_guess("given", X[..., :2], uv, w, SIZE, K=std.K)
     np.testing.assert_allclose(given.poses, std.poses, rtol=1e-12, atol=1e-12)
     assert np.abs(pinhole.poses - std.poses).max() > 1e-3
+    with pytest.raises(ValueError, match="mode"):
+        zhang.initial_guess("given", X[..., :2], uv, w, SIZE)  # no K
     # With skew, the undistortion inverts the whole camera matrix.
     Ks = std.K.copy()
     Ks[0, 1] = 5.0
