@@ -172,15 +172,10 @@ class CameraModel:
         return jnp.stack([eu, ev], -1), cols, T
 
 
-def rotation_and_left_jacobian(rvec: Float[Array, "*b 3"]) -> tuple[Array, Array]:
-    """`R(rvec)` and the left Jacobian `Jl(rvec)` of SO(3), both `(*b, 3, 3)`.
-
-    `R = I + a K + b K^2` and `Jl = I + b K + c K^2` with `K = [r]x`, `t = |r|`,
-    `a = sin(t)/t`, `b = (1 - cos t)/t^2`, `c = (t - sin t)/t^3`, so that
-    `R(r + dr) = exp([Jl(r) dr]x) R(r)` to first order. Below `t^2 = 1e-4` the coefficients come
-    from their Taylor series (to `t^6`: error below 1e-16), and the exact branch never sees t = 0.
-    """
-    t2 = jnp.sum(rvec * rvec, -1)
+def _so3_coefficients(t2):
+    """`a = sin(t)/t`, `b = (1 - cos t)/t^2`, `c = (t - sin t)/t^3` of `t^2 = |r|^2`, from their
+    Taylor series (to `t^6`: error below 1e-16) below `t^2 = 1e-4`; double where, so that the exact
+    branch never sees t = 0 and forward-mode derivatives there are exact and finite."""
     small = t2 < 1e-4
     t2s = jnp.where(small, 1.0, t2)
     t = jnp.sqrt(t2s)
@@ -189,6 +184,17 @@ def rotation_and_left_jacobian(rvec: Float[Array, "*b 3"]) -> tuple[Array, Array
     b = jnp.where(small, 0.5 - t2 / 24.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0)), (1.0 - cs) / t2s)
     c = jnp.where(small, 1.0 / 6.0 - t2 / 120.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0)),
                   (1.0 - sn / t) / t2s)
+    return a, b, c
+
+
+def rotation_and_left_jacobian(rvec: Float[Array, "*b 3"]) -> tuple[Array, Array]:
+    """`R(rvec)` and the left Jacobian `Jl(rvec)` of SO(3), both `(*b, 3, 3)`.
+
+    `R = I + a K + b K^2` and `Jl = I + b K + c K^2` with `K = [r]x` (`_so3_coefficients`), so
+    that `R(r + dr) = exp([Jl(r) dr]x) R(r)` to first order.
+    """
+    t2 = jnp.sum(rvec * rvec, -1)
+    a, b, c = _so3_coefficients(t2)
     r0, r1, r2 = rvec[..., 0], rvec[..., 1], rvec[..., 2]
     z = jnp.zeros_like(t2)
     K = jnp.stack([jnp.stack([z, -r2, r1], -1), jnp.stack([r2, z, -r0], -1),
@@ -201,19 +207,13 @@ def rotation_and_left_jacobian(rvec: Float[Array, "*b 3"]) -> tuple[Array, Array
 
 
 def rotate(rvec: Float[Array, "3"], X: Float[Array, "N 3"]) -> Float[Array, "N 3"]:
-    """`R(rvec) @ X` by Rodrigues' formula `X + a (r x X) + b r x (r x X)`.
+    """`R(rvec) @ X` by Rodrigues' formula `X + a (r x X) + b r x (r x X)` (`_so3_coefficients`).
 
     Equal to `diffcam.rotation.rodrigues(rvec) @ X`; written out because jaxlie's quaternion route
     compiles to a graph several times larger inside the solver's Jacobian, and compile time is part of
-    the first calibration. `a = sin(t)/t`, `b = (1 - cos t)/t^2` use their Taylor series near t = 0
-    (double where, so that the forward-mode derivative at rvec = 0 is exact and finite).
+    the first calibration.
     """
-    t2 = rvec @ rvec
-    small = t2 < 1e-12
-    t2s = jnp.where(small, 1.0, t2)
-    t = jnp.sqrt(t2s)
-    a = jnp.where(small, 1.0 - t2 / 6.0, jnp.sin(t) / t)
-    b = jnp.where(small, 0.5 - t2 / 24.0, (1.0 - jnp.cos(t)) / t2s)
+    a, b, _ = _so3_coefficients(rvec @ rvec)
     c = jnp.cross(rvec, X)
     return X + a * c + b * jnp.cross(rvec, c)
 
