@@ -42,6 +42,7 @@ columns of the normal equations are replaced by the identity), so one compiled p
 from __future__ import annotations
 
 import functools
+import re
 from collections.abc import Callable
 from typing import Any
 
@@ -285,11 +286,25 @@ def _gscaled(G, n, cost, mask):
 
 # Compile time is part of the first call. On the CPU backend, dropping LLVM's expensive passes and
 # XLA's newer (MLIR) fusion emitters cuts the compile time about 2.5x and changes the run time by
-# under 10 % (measured on the calibration problem, 15 and 1000 views).
-@functools.partial(jax.jit, static_argnames=("fn", "loss"),
-                   compiler_options={"xla_llvm_disable_expensive_passes": True,
-                                     "xla_cpu_use_fusion_emitters": False})
-def _lm(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xtol, ftol, gtol, lam0):
+# under 10 % (measured on the calibration problem, 15 and 1000 views). XLA's YNNPACK fusions (its
+# default for the dots and reductions here) run the calibration problem 8-15 % slower than XLA's own
+# kernels (15 to 1000 views, same process, alternating) and add 0.1-0.4 s of compilation: an empty
+# list turns them off.
+COMPILER_OPTIONS = {"xla_llvm_disable_expensive_passes": True, "xla_cpu_use_fusion_emitters": False,
+                    "xla_cpu_experimental_ynn_fusion_type": ""}
+_STATIC = ("fn", "loss")
+
+
+def compiler_options() -> dict:
+    """`COMPILER_OPTIONS` less those this jaxlib does not know (found on first use, see `_solve`)."""
+    return {k: v for k, v in COMPILER_OPTIONS.items() if k not in _UNSUPPORTED}
+
+
+_UNSUPPORTED: set[str] = set()
+
+
+def _lm_impl(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xtol, ftol, gtol,
+             lam0):
     """The whole Levenberg-Marquardt iteration as one compiled `while_loop`.
 
     The model is evaluated at one place only, the trial point of each pass (the first pass
@@ -345,6 +360,24 @@ def _lm(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xtol, f
                       lam=lam, U=U, V=V, W=W, g_shared=ga, g_views=gb, residuals=E)
 
 
+_lm = jax.jit(_lm_impl, static_argnames=_STATIC, compiler_options=compiler_options())
+
+
+def _solve(*args):
+    """`_lm(*args)`; a compiler option that this jaxlib does not know (the XLA flags above come and
+    go between releases) is dropped, with the program compiled again without it."""
+    global _lm
+    while True:
+        try:
+            return _lm(*args)
+        except Exception as e:  # jax's runtime error type has changed name between releases
+            m = re.search(r"[Nn]o such compile option: '(\w+)'", str(e))
+            if m is None or m.group(1) not in COMPILER_OPTIONS or m.group(1) in _UNSUPPORTED:
+                raise
+            _UNSUPPORTED.add(m.group(1))
+            _lm = jax.jit(_lm_impl, static_argnames=_STATIC, compiler_options=compiler_options())
+
+
 def structured_lm(
     fn: Callable[[Array, Array, Any], Array],
     shared0: Float[Array, " n"],
@@ -390,7 +423,7 @@ def structured_lm(
     with jax.enable_x64(True):  # the solver works in float64 whatever the caller's setting
         # numpy arguments go to the compiled solver as they are: its own transfer is cheaper than a
         # jnp.asarray per argument (0.6 ms of a 5 ms calibration at 15 views).
-        sol = _lm(fn, loss, shared0, f64(views0), jax.tree.map(f64, data), f64(weights), f64(mask),
+        sol = _solve(fn, loss, shared0, f64(views0), jax.tree.map(f64, data), f64(weights), f64(mask),
                   float(loss_scale), int(max_iter), float(xtol), float(ftol), float(gtol),
                   float(lam0))
         return jax.tree.map(np.asarray, sol)

@@ -335,6 +335,7 @@ def test_hand_jacobian_matches_jacfwd():
     import jax
     import jax.numpy as jnp
 
+    from fitting import lm
     from fitting.calibrate import DISTORTIONS, CameraModel
 
     rng = np.random.default_rng(5)
@@ -345,7 +346,7 @@ def test_hand_jacobian_matches_jacfwd():
     poses = jnp.asarray(np.array([np.r_[t * axis, 10.0, -5.0, 600.0] for t in angles]))
     V = len(angles)
     Xs, uvs = jnp.asarray(np.broadcast_to(X, (V, 20, 3))), jnp.asarray(np.broadcast_to(uv, (V, 20, 2)))
-    opts = {"xla_llvm_disable_expensive_passes": True, "xla_cpu_use_fusion_emitters": False}
+    opts = lm.compiler_options()  # the options the solver compiles with
     for distortion in ("opencv14", "fisheye"):
         m = CameraModel(*DISTORTIONS[distortion])
         a = jnp.asarray(np.r_[800.0, 0.99, 320.0, 240.0, 1.5, rng.normal(size=m.nd) * 0.02])

@@ -103,3 +103,22 @@ def test_spd_solve_matches_numpy_and_flags_indefinite():
     bad[2] -= 2 * np.linalg.eigvalsh(bad[2])[-1] * np.eye(7)  # negative definite
     X = np.asarray(jax.jit(lm._spd_solve)(bad, B))
     assert np.all(np.isnan(X[2])) and np.all(np.isfinite(X[[0, 1, 3]]))
+
+
+def test_unknown_compiler_option_is_dropped(monkeypatch):
+    # The XLA flags in COMPILER_OPTIONS come and go between jaxlib releases: one this jaxlib does not
+    # know must cost a recompilation, not the solver.
+    bogus = "xla_diffcam_test_no_such_option"
+    a, b, d = _problem(2)
+    w = np.ones(d.shape[:2])
+    ref = lm.structured_lm(Circles(), a, b, jnp.asarray(d), w)
+    monkeypatch.setitem(lm.COMPILER_OPTIONS, bogus, True)
+    monkeypatch.setattr(lm, "_UNSUPPORTED", set())
+    monkeypatch.setattr(lm, "_lm", jax.jit(lm._lm_impl, static_argnames=lm._STATIC,
+                                           compiler_options=lm.compiler_options()))
+    with pytest.raises(Exception, match=bogus):  # the premise: this jaxlib rejects it
+        lm._lm.lower(Circles(), "l2", a, b, jnp.asarray(d), w, np.ones(3), 1.0, 5, 1e-12, 1e-14,
+                     1e-12, 1e-6).compile()
+    sol = lm.structured_lm(Circles(), a, b, jnp.asarray(d), w)
+    assert lm._UNSUPPORTED == {bogus} and bogus not in lm.compiler_options()
+    np.testing.assert_allclose(sol.shared, ref.shared, rtol=1e-12)
