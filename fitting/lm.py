@@ -70,7 +70,7 @@ NONFINITE = 7
 STOP_MESSAGES = {
     RUNNING: "running",
     XTOL: "converged: relative parameter step below xtol",
-    FTOL: "converged: relative cost decrease below ftol",
+    FTOL: "converged: relative cost decrease (of the last step, or predicted for the next) below ftol",
     GTOL: "converged: scaled gradient below gtol",
     ZERO_COST: "converged: the residuals are zero",
     STALLED: "converged: no step decreases the cost at floating-point precision",
@@ -319,11 +319,11 @@ def _lm_impl(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xt
     P, k = jax.eval_shape(fn, shared0, views0[0], jax.tree.map(lambda x: x[0], data)).shape
 
     def body(st):
-        a, b, cost, G, E, lam, nu, it, stop, first, cost0 = st
-        ha, hb, pred = _step(G, n, mask, lam)
+        # (ha, hb, pred): the step from the kept point and its predicted decrease, computed at the
+        # end of the previous pass (zero before the first pass, which evaluates the start).
+        a, b, cost, G, E, lam, nu, it, stop, first, cost0, ha, hb, pred = st
         # One reduction per test: a NaN or an infinity anywhere makes the sum non-finite.
         step_ok = jnp.isfinite(pred + jnp.sum(ha) + jnp.sum(hb))
-        ha, hb = jnp.where(first, 0.0, ha), jnp.where(first, 0.0, hb)
         a1, b1 = a + ha, b + hb
         cost1, G1, E1 = _blocks(fn, loss, a1, b1, data, weights, scale)
         finite = jnp.isfinite(cost1 + jnp.sum(G1))
@@ -332,29 +332,36 @@ def _lm_impl(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xt
         small = (jnp.sqrt(jnp.sum(ha**2) + jnp.sum(hb**2))
                  <= xtol * (jnp.sqrt(jnp.sum(a**2) + jnp.sum(b**2)) + xtol))
         gs = _gscaled(G1, n, cost1, mask)
-        stop_accepted = jnp.select(
-            [small, cost - cost1 <= ftol * cost, gs <= gtol, cost1 == 0],
-            [XTOL, FTOL, GTOL, ZERO_COST], RUNNING)
-        stop_first = jnp.select([~finite, cost1 == 0, gs <= gtol], [NONFINITE, ZERO_COST, GTOL],
-                                RUNNING)
-        stop = jnp.where(first, stop_first, jnp.where(accept, stop_accepted, RUNNING))
         # Nielsen's update, except that a good step may divide lambda by up to 10 (see above).
         lam = jnp.where(first, lam, jnp.where(accept, lam * jnp.maximum(
             0.1, 1.0 - (2.0 * gain - 1.0) ** 3), lam * nu))
         nu = jnp.where(accept, 2.0, 2.0 * nu)
         it = it + jnp.where(first, 0, 1)
+        keep = lambda new, old: jnp.where(accept, new, old)
+        a, b, cost_new, G, E = keep(a1, a), keep(b1, b), keep(cost1, cost), keep(G1, G), keep(E1, E)
+        # The next step, from the kept point with the updated damping. Its predicted decrease is
+        # the second FTOL test: when the model promises less than ftol * cost, that step is not
+        # taken (it would cost one more evaluation of the model and its Jacobian for nothing).
+        ha, hb, pred = _step(G, n, mask, lam)
+        flat = pred <= ftol * cost1  # False when pred is NaN
+        stop_accepted = jnp.select(
+            [small, (cost - cost1 <= ftol * cost) | flat, gs <= gtol, cost1 == 0],
+            [XTOL, FTOL, GTOL, ZERO_COST], RUNNING)
+        stop_first = jnp.select([~finite, cost1 == 0, gs <= gtol, flat],
+                                [NONFINITE, ZERO_COST, GTOL, FTOL], RUNNING)
+        stop = jnp.where(first, stop_first, jnp.where(accept, stop_accepted, RUNNING))
         stop = jnp.where((stop == RUNNING) & (lam > 1e16), STALLED, stop)
         stop = jnp.where((stop == RUNNING) & (it >= max_iter), MAX_ITER, stop)
-        keep = lambda new, old: jnp.where(accept, new, old)
-        return (keep(a1, a), keep(b1, b), keep(cost1, cost), keep(G1, G), keep(E1, E), lam, nu, it,
-                stop, jnp.asarray(False), jnp.where(first, cost1, cost0))
+        return (a, b, cost_new, G, E, lam, nu, it, stop, jnp.asarray(False),
+                jnp.where(first, cost1, cost0), ha, hb, pred)
 
     inf = jnp.asarray(jnp.inf, f)
     G0 = jnp.broadcast_to(jnp.pad(jnp.eye(p, dtype=f), ((n, 1), (n, 1))), (nv, n + p + 1, n + p + 1))
     st = (shared0, views0, inf, G0, zeros(nv, P, k), jnp.asarray(lam0, f), jnp.asarray(2.0, f),
-          jnp.asarray(0), jnp.asarray(RUNNING), jnp.asarray(True), inf)
-    a, b, cost, G, E, lam, _, it, stop, _, cost0 = lax.while_loop(lambda st: st[8] == RUNNING,
-                                                                  body, st)
+          jnp.asarray(0), jnp.asarray(RUNNING), jnp.asarray(True), inf, zeros(n), zeros(nv, p),
+          jnp.asarray(0.0, f))
+    a, b, cost, G, E, lam, _, it, stop, *_, cost0, _, _, _ = lax.while_loop(
+        lambda st: st[8] == RUNNING, body, st)
     U, V, W, ga, gb = _split(G, n)
     return LMSolution(shared=a, views=b, cost=cost, initial_cost=cost0, iterations=it, stop=stop,
                       lam=lam, U=U, V=V, W=W, g_shared=ga, g_views=gb, residuals=E)
