@@ -29,7 +29,16 @@ Damping is Marquardt's (`lambda * diag`), with Nielsen's gain-ratio update of la
 Tingleff, "Methods for non-linear least squares problems", 2004, section 3.2), except that a good step
 may divide lambda by up to 10 (Nielsen: 3), as OpenCV's CvLevMarq does, and lambda starts at 1e-6: on
 calibration problems, whose normal equations are badly conditioned (k1, k2, k3 and f are strongly
-correlated), this cuts the iterations from 12 to 7 (15 views) at the same minimum.
+correlated), this cuts the iterations from 12 to 7 (15 views) at the same minimum (measured before the
+second ftol test below).
+
+Stopping tests use MINPACK's three tolerances, tested after each accepted step: `xtol` on the step's
+relative size, `gtol` on the scaled gradient, and `ftol` on the relative cost decrease, which is either
+the last step's actual one or the predicted one of the next step (computed at the end of each pass from
+the new linearisation, for the next pass). The second form stops one pass earlier, at 15 to 1000 views
+(7 -> 6 iterations at 15): the next step would lower the cost by less than `ftol * cost`, so in units
+of the reported sigmas it would move the parameters by about `sqrt(ftol * 2N)` or less (`N` points), 4e-5
+at 15 views and the default `ftol = 1e-12` of `calibrate_camera`.
 
 Robust losses act on each point's squared residual norm `s` (a point is one 2-vector): the cost is
 `sum w * rho(s)` and each iteration solves the reweighted normal equations with weights `rho'(s)`
