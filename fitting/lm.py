@@ -354,8 +354,8 @@ def _lm_impl(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xt
         ha, hb, pred = _step(G, n, mask, lam)
         flat = pred <= ftol * cost1  # False when pred is NaN
         stop_accepted = jnp.select(
-            [small, (cost - cost1 <= ftol * cost) | flat, gs <= gtol, cost1 == 0],
-            [XTOL, FTOL, GTOL, ZERO_COST], RUNNING)
+            [cost1 == 0, small, (cost - cost1 <= ftol * cost) | flat, gs <= gtol],
+            [ZERO_COST, XTOL, FTOL, GTOL], RUNNING)
         stop_first = jnp.select([~finite, cost1 == 0, gs <= gtol, flat],
                                 [NONFINITE, ZERO_COST, GTOL, FTOL], RUNNING)
         stop = jnp.where(first, stop_first, jnp.where(accept, stop_accepted, RUNNING))
