@@ -2,10 +2,11 @@
 
 Prints, per view count, the median warm time of each over repeats (wall clock and process CPU time,
 interleaved so that both see the same machine load, with a pause before each call so that neither
-runs while the other's threads are still spinning), their ratios, |rms - OpenCV's rms| and the
-iteration counts; then the first call in a fresh Python process (a subprocess, compilation included,
-imports excluded, the persistent compilation cache off), also in wall and CPU time. Both solvers get
-tight stopping criteria so that both converge to the same minimum (OpenCV: COUNT+EPS, 1000, 1e-15).
+runs while the other's threads are still spinning), their ratios, |rms - OpenCV's rms|, the largest
+difference between the camera matrices (px) and the iteration counts; then the first call in a fresh
+Python process (a subprocess, compilation included, imports excluded, the persistent compilation cache
+off), also in wall and CPU time. diffcam runs with its defaults, OpenCV with tight stopping criteria
+(COUNT+EPS, 1000, 1e-15), so that both reach the same minimum.
 
 On a shared machine the wall-clock numbers depend on the load (printed); the CPU times much less.
 
@@ -74,7 +75,7 @@ def main(argv=None):
 
     print(f"load average at start: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
     print(f"{'views':>6} {'cv2 wall':>9} {'ours wall':>9} {'ratio':>6} {'cv2 cpu':>8} "
-          f"{'ours cpu':>8} {'ratio':>6} {'|drms| px':>10} {'iters':>6}")
+          f"{'ours cpu':>8} {'ratio':>6} {'|drms| px':>10} {'|dK| px':>8} {'iters':>6}")
     for v in args.views:
         obj, img = synthetic_views(v, seed=v)
         o32, i32 = f32(obj), f32(img)
@@ -88,7 +89,8 @@ def main(argv=None):
             ref.append((w, c))
         mo, mr = np.median(ours, axis=0), np.median(ref, axis=0)
         print(f"{v:6d} {mr[0]:9.4f} {mo[0]:9.4f} {mr[0] / mo[0]:5.1f}x {mr[1]:8.4f} {mo[1]:8.4f} "
-              f"{mr[1] / mo[1]:5.1f}x {abs(res.rms - out[0]):10.2e} {res.iterations:>6d}"
+              f"{mr[1] / mo[1]:5.1f}x {abs(res.rms - out[0]):10.2e} "
+              f"{np.max(np.abs(res.camera_matrix - out[1])):8.1e} {res.iterations:>6d}"
               + ("" if res.converged else f"  NOT CONVERGED: {res.reason}"), flush=True)
     for v in sorted({args.views[0], 15}):
         runs = [first_call(v) for _ in range(args.first_calls)]
