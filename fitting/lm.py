@@ -32,13 +32,17 @@ calibration problems, whose normal equations are badly conditioned (k1, k2, k3 a
 correlated), this cuts the iterations from 12 to 7 (15 views) at the same minimum (measured before the
 second ftol test below).
 
-Stopping tests use MINPACK's three tolerances, tested after each accepted step: `xtol` on the step's
-relative size, `gtol` on the scaled gradient, and `ftol` on the relative cost decrease, which is either
-the last step's actual one or the predicted one of the next step (computed at the end of each pass from
-the new linearisation, for the next pass). The second form stops one pass earlier, at 15 to 1000 views
-(7 -> 6 iterations at 15): the next step would lower the cost by less than `ftol * cost`, so in units
-of the reported sigmas it would move the parameters by about `sqrt(ftol * 2N)` or less (`N` points), 4e-5
-at 15 views and the default `ftol = 1e-12` of `calibrate_camera`.
+Stopping tests use MINPACK's three tolerances, after each accepted step (and at the start): `xtol` on
+the step's relative size, `gtol` on the scaled gradient (MINPACK's), and `ftol` on the relative cost
+decrease. Unlike MINPACK, which stops when both the actual and the predicted decrease of the step just
+tried are below `ftol`, this stops when either the last step's actual decrease or the next step's
+predicted one is (the next step is computed at the end of each pass from the new linearisation, for the
+next pass). The second form saves one pass at 15 to 1000 views (7 -> 6 iterations at 15). It bounds the
+step not taken, not the distance to the minimum: for the L2 loss and a small damping, as at the end of a
+calibration, that step would move each parameter by at most `sqrt(ftol * 2N)` of its reported sigma
+(`N` points): 4e-5 at 15 views and `calibrate_camera`'s default `ftol = 1e-12`. A predicted decrease
+that is clearly negative (rounding garbage from a nearly singular damped system) never stops it: that
+step is tried, as any other.
 
 Robust losses act on each point's squared residual norm `s` (a point is one 2-vector): the cost is
 `sum w * rho(s)` and each iteration solves the reweighted normal equations with weights `rho'(s)`
@@ -52,6 +56,7 @@ from __future__ import annotations
 
 import functools
 import re
+import threading
 from collections.abc import Callable
 from typing import Any
 
@@ -302,14 +307,36 @@ def _gscaled(G, n, cost, mask):
 COMPILER_OPTIONS = {"xla_llvm_disable_expensive_passes": True, "xla_cpu_use_fusion_emitters": False,
                     "xla_cpu_experimental_ynn_fusion_type": ""}
 _STATIC = ("fn", "loss")
+_UNSUPPORTED: set[str] = set()  # options this jaxlib rejected
+_REBUILD = threading.Lock()
 
 
-def compiler_options() -> dict:
-    """`COMPILER_OPTIONS` less those this jaxlib does not know (found on first use, see `_solve`)."""
+def _options() -> dict:
     return {k: v for k, v in COMPILER_OPTIONS.items() if k not in _UNSUPPORTED}
 
 
-_UNSUPPORTED: set[str] = set()
+def _rejected_option(error: Exception, options: dict) -> str | None:
+    """The option of `options` that a compilation error says this jaxlib does not know, if any."""
+    m = re.search(r"[Nn]o such compile option: '(\w+)'", str(error))
+    return m.group(1) if m is not None and m.group(1) in options else None
+
+
+def compiler_options() -> dict:
+    """The options of `COMPILER_OPTIONS` that this jaxlib accepts (XLA's flags come and go between
+    releases): those it rejects when compiling a trivial function are dropped, for good.
+
+    The solver itself does not pay for this probe: it drops a rejected option when its own
+    compilation fails (`_solve`)."""
+    while True:
+        options = _options()
+        try:
+            jax.jit(lambda x: x + 1, compiler_options=options).lower(0.0).compile()
+            return options
+        except Exception as e:  # jax's runtime error type has changed name between releases
+            key = _rejected_option(e, options)
+            if key is None:
+                raise
+            _UNSUPPORTED.add(key)
 
 
 def _lm_impl(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xtol, ftol, gtol,
@@ -352,7 +379,9 @@ def _lm_impl(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xt
         # the second FTOL test: when the model promises less than ftol * cost, that step is not
         # taken (it would cost one more evaluation of the model and its Jacobian for nothing).
         ha, hb, pred = _step(G, n, mask, lam)
-        flat = pred <= ftol * cost1  # False when pred is NaN
+        # |pred|: a damped step predicts a decrease >= 0; a clearly negative one is rounding garbage
+        # from a nearly singular system (it must be tried, not trusted), a tiny one is a minimum.
+        flat = jnp.isfinite(pred + jnp.sum(ha) + jnp.sum(hb)) & (jnp.abs(pred) <= ftol * cost1)
         stop_accepted = jnp.select(
             [cost1 == 0, small, (cost - cost1 <= ftol * cost) | flat, gs <= gtol],
             [ZERO_COST, XTOL, FTOL, GTOL], RUNNING)
@@ -376,22 +405,28 @@ def _lm_impl(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xt
                       lam=lam, U=U, V=V, W=W, g_shared=ga, g_views=gb, residuals=E)
 
 
-_lm = jax.jit(_lm_impl, static_argnames=_STATIC, compiler_options=compiler_options())
+_lm = jax.jit(_lm_impl, static_argnames=_STATIC, compiler_options=_options())
+_lm_options = _options()  # those `_lm` compiles with
 
 
 def _solve(*args):
-    """`_lm(*args)`; a compiler option that this jaxlib does not know (the XLA flags above come and
-    go between releases) is dropped, with the program compiled again without it."""
-    global _lm
+    """`_lm(*args)`; a compiler option that this jaxlib does not know is dropped, and the program
+    compiled again without it."""
+    global _lm, _lm_options
     while True:
+        with _REBUILD:
+            solver, options = _lm, _lm_options
         try:
-            return _lm(*args)
+            return solver(*args)
         except Exception as e:  # jax's runtime error type has changed name between releases
-            m = re.search(r"[Nn]o such compile option: '(\w+)'", str(e))
-            if m is None or m.group(1) not in COMPILER_OPTIONS or m.group(1) in _UNSUPPORTED:
+            key = _rejected_option(e, options)
+            if key is None:
                 raise
-            _UNSUPPORTED.add(m.group(1))
-            _lm = jax.jit(_lm_impl, static_argnames=_STATIC, compiler_options=compiler_options())
+            with _REBUILD:
+                _UNSUPPORTED.add(key)
+                if _lm is solver:  # else another thread has rebuilt it already
+                    _lm_options = _options()
+                    _lm = jax.jit(_lm_impl, static_argnames=_STATIC, compiler_options=_lm_options)
 
 
 def structured_lm(
@@ -422,7 +457,7 @@ def structured_lm(
     - `weights`: `(V, P)` per-point weights; 0 marks padding or rejected points.
     - `mask`: `(n,)` 1 for a free shared parameter, 0 for a fixed one (default: all free).
     - `loss`, `loss_scale`: robust loss (see `robust_rho`) and its scale in residual units.
-    - `max_iter`, `xtol`, `ftol`, `gtol`: stopping criteria (MINPACK's meaning); `lam0`: initial
+    - `max_iter`, `xtol`, `ftol`, `gtol`: stopping criteria (see the module docstring); `lam0`: initial
       damping relative to the diagonal. `max_iter=0` evaluates the start only (stop `MAX_ITER`
       unless the start already satisfies a test).
 

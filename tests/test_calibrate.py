@@ -56,20 +56,23 @@ def test_matches_opencv_rms_and_parameters(views):
     assert np.all(np.abs(C - C.T) <= 1e-9 * scale + 1e-300)
 
 
-def test_default_stop_is_at_the_minimum(views):
+@pytest.mark.parametrize("loss", ["l2", "huber"])
+def test_default_stop_is_at_the_minimum(views, loss):
     # The default stopping tests (ftol: the last step's, or the next step's predicted, relative cost
     # decrease) leave every parameter within a tiny fraction of its sigma of where the iteration
-    # stops when no test can stop it before the cost stalls at rounding.
+    # stops when no test can stop it before the cost stalls at rounding. Huber: the IRLS path, which
+    # converges linearly.
     obj, img = views
-    res = calibrate_camera(obj, img, SIZE)
-    full = calibrate_camera(obj, img, SIZE, xtol=0.0, ftol=0.0, gtol=0.0, max_iter=60)
+    res = calibrate_camera(obj, img, SIZE, loss=loss)
+    full = calibrate_camera(obj, img, SIZE, loss=loss, xtol=0.0, ftol=0.0, gtol=0.0, max_iter=60)
     assert res.converged and full.converged, (res.reason, full.reason)
     assert full.iterations > res.iterations
     K, Kf, std = res.camera_matrix, full.camera_matrix, res.std_intrinsics
     got = np.r_[K[0, 0], K[1, 1], K[0, 2], K[1, 2], res.dist_coeffs]
     want = np.r_[Kf[0, 0], Kf[1, 1], Kf[0, 2], Kf[1, 2], full.dist_coeffs]
     assert np.max(np.abs(got - want) / std[:9]) < 1e-3
-    assert np.max(np.abs(res.tvecs - full.tvecs) / res.std_extrinsics[:, 3:]) < 1e-3
+    poses, poses_full = np.c_[res.rvecs, res.tvecs], np.c_[full.rvecs, full.tvecs]
+    assert np.max(np.abs(poses - poses_full) / res.std_extrinsics) < 1e-3
     assert abs(res.rms - full.rms) <= 1e-12 * full.rms
 
 

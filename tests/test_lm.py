@@ -112,13 +112,54 @@ def test_unknown_compiler_option_is_dropped(monkeypatch):
     a, b, d = _problem(2)
     w = np.ones(d.shape[:2])
     ref = lm.structured_lm(Circles(), a, b, jnp.asarray(d), w)
+    dropped = set(lm._UNSUPPORTED)  # what this jaxlib has rejected already
     monkeypatch.setitem(lm.COMPILER_OPTIONS, bogus, True)
-    monkeypatch.setattr(lm, "_UNSUPPORTED", set())
+    monkeypatch.setattr(lm, "_UNSUPPORTED", set(dropped))
+    opts = lm._options()
+    assert bogus in opts
+    monkeypatch.setattr(lm, "_lm_options", opts)
     monkeypatch.setattr(lm, "_lm", jax.jit(lm._lm_impl, static_argnames=lm._STATIC,
-                                           compiler_options=lm.compiler_options()))
+                                           compiler_options=opts))
     with pytest.raises(Exception, match=bogus):  # the premise: this jaxlib rejects it
         lm._lm.lower(Circles(), "l2", a, b, jnp.asarray(d), w, np.ones(3), 1.0, 5, 1e-12, 1e-14,
                      1e-12, 1e-6).compile()
     sol = lm.structured_lm(Circles(), a, b, jnp.asarray(d), w)
-    assert lm._UNSUPPORTED == {bogus} and bogus not in lm.compiler_options()
+    assert lm._UNSUPPORTED == dropped | {bogus} and bogus not in lm._lm_options
     np.testing.assert_allclose(sol.shared, ref.shared, rtol=1e-12)
+    # The probe finds it too, without a solve.
+    monkeypatch.setattr(lm, "_UNSUPPORTED", set(dropped))
+    assert lm.compiler_options() == {k: v for k, v in opts.items() if k != bogus}
+    assert lm._UNSUPPORTED == dropped | {bogus}
+
+
+@dataclasses.dataclass(frozen=True)
+class NearlyCollinear:
+    """Circles with a 4th shared parameter nearly collinear with the centre's x: the damped normal
+    equations are close to singular (condition about 1e16 after Jacobi scaling)."""
+
+    eps: float
+
+    def __call__(self, a, b, d):
+        t = d[:, 0]
+        cx = a[0] + a[3] * (1 + self.eps * jnp.cos(3 * t))
+        r = b[0] * (1 + a[2] * jnp.cos(2 * t))
+        return jnp.stack([cx + r * jnp.cos(t + b[1]), a[1] + r * jnp.sin(t + b[1])], -1) - d[:, 1:]
+
+
+def test_nearly_singular_problem_does_not_stop_on_a_garbage_prediction():
+    # Found in review: the next step's predicted decrease came out negative (-5e-4 of the cost,
+    # rounding garbage at lambda ~ 1e-16) and the solver reported convergence 1e-3 above the minimum.
+    rng = np.random.default_rng(3)
+    for trial in range(26):  # the inputs of the 26th of the reviewer's random trials
+        eps = 10.0 ** -rng.uniform(4, 13)
+        a, b, d = _problem(trial % 5)
+        a = np.r_[a, 0.0]
+        a0 = a + rng.normal(size=4) * [0.3, 0.3, 0.1, 0.3]
+        b0 = b * (1 + rng.normal(size=b.shape) * 0.2)
+    w = np.ones(d.shape[:2])
+    run = lambda a, b, **k: lm.structured_lm(NearlyCollinear(eps), a, b, jnp.asarray(d), w, **k)
+    sol = run(a0, b0)
+    assert int(sol.stop) in lm.CONVERGED_CODES, lm.stop_message(sol.stop)
+    # A minimum: iterating on from it, with fresh damping and no tolerances, finds nothing lower.
+    more = run(sol.shared, sol.views, xtol=0.0, ftol=0.0, gtol=0.0, max_iter=400)
+    assert float(more.cost) >= float(sol.cost) * (1 - 1e-10)
