@@ -474,9 +474,9 @@ def structured_lm(
     with jax.enable_x64(True):  # the solver works in float64 whatever the caller's setting
         # numpy arguments go to the compiled solver as they are: its own transfer is cheaper than a
         # jnp.asarray per argument (0.6 ms of a 5 ms calibration at 15 views).
-        sol = _solve(fn, loss, shared0, f64(views0), jax.tree.map(f64, data), f64(weights), f64(mask),
-                  float(loss_scale), int(max_iter), float(xtol), float(ftol), float(gtol),
-                  float(lam0))
+        sol = _solve(fn, loss, shared0, f64(views0), jax.tree.map(f64, data), f64(weights),
+                     f64(mask), float(loss_scale), int(max_iter), float(xtol), float(ftol),
+                     float(gtol), float(lam0))
         return jax.tree.map(np.asarray, sol)
 
 

@@ -150,7 +150,7 @@ def test_nearly_singular_problem_does_not_stop_on_a_garbage_prediction():
     # Found in review: the next step's predicted decrease came out negative (-5e-4 of the cost,
     # rounding garbage at lambda ~ 1e-16) and the solver reported convergence 1e-3 above the minimum.
     rng = np.random.default_rng(3)
-    for trial in range(26):  # the inputs of the 26th of the reviewer's random trials
+    for trial in range(26):  # the 26th of a series of random nearly singular problems: it exposed it
         eps = 10.0 ** -rng.uniform(4, 13)
         a, b, d = _problem(trial % 5)
         a = np.r_[a, 0.0]
