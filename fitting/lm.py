@@ -245,9 +245,10 @@ def _eliminate(M, start, stop):
         M = M - col[..., :, None] * row[..., None, :]
         return lax.dynamic_update_index_in_dim(M, row, k, axis=-2), ok
 
-    # Two pivots per pass: half the loop's own overhead (a pass costs more than the arithmetic of a
-    # pivot on these sizes) for little more to compile.
-    return lax.fori_loop(start, stop, pivot, (M, jnp.ones(M.shape[:-2], bool)), unroll=2)
+    # One pivot per pass. Two per pass (`unroll=2`) made no difference to the calibration's run time
+    # (15 to 200 views, in one process, alternating) and cost about 0.1 s more compilation (of a
+    # 1.3-2.1 s first call at 15 views).
+    return lax.fori_loop(start, stop, pivot, (M, jnp.ones(M.shape[:-2], bool)))
 
 
 def _spd_solve(A, B):
