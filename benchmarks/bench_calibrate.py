@@ -18,8 +18,17 @@ Levenberg-Marquardt alone took 1.3-1.6 ms at 15 views against 2.1-2.5 ms unpinne
 alternating processes). OpenCV's threads then share that core too. The default, unpinned run is
 the reference for the project's claims.
 
+`--phases` prints instead where diffcam's warm time goes, in the same protocol: the marginal cost of
+the initialisation (Zhang's closed form and the poses, numpy), of the compiled solver (dispatch,
+Levenberg-Marquardt, transfer back) and of the result (sigmas and the result object, numpy), each
+measured as the time saved when that step returns its output from a cache (the median over repeats
+of the difference to the full call of the same repeat), interleaved with full calls and with OpenCV.
+The rest (full call minus the three) is the input checks and padding, but the three costs do not add
+up exactly: a step that is skipped also changes how warm the caches and the clock are for the next
+one, so the rest can come out negative (at 15 views it did, by up to 0.6 ms).
+
     python benchmarks/bench_calibrate.py [--views 15 50 200 1000] [--repeats 7] [--first-calls 3]
-                                         [--cpus 0]
+                                         [--cpus 0] [--phases]
 
 With the defaults (all four sizes) a run takes 1-2 minutes on the 2-core development machine.
 """
@@ -76,12 +85,48 @@ def first_call(views: int) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def phases(views, repeats):
+    """Median wall times (ms) of OpenCV, of a full calibrate_camera and of its steps' marginal costs."""
+    from fitting import calibrate, lm
+
+    steps = {"init": (calibrate, "_initial_shared"), "solver": (lm, "structured_lm"),
+             "result": (calibrate, "_mono_result")}
+    originals = {k: getattr(mod, name) for k, (mod, name) in steps.items()}
+
+    def cached(f):
+        out = []
+        return lambda *a, **k: out[0] if out else out.append(f(*a, **k)) or out[0]
+
+    obj, img = synthetic_views(views, seed=views)
+    o32, i32 = f32(obj), f32(img)
+    variants = {"full": None, **{k: k for k in steps}}
+    times = {k: [] for k in ["cv2", *variants]}
+    try:
+        for _ in range(repeats):
+            _, w, _ = _timed(lambda: cv2.calibrateCamera(o32, i32, SIZE, None, None, criteria=TIGHT))
+            times["cv2"].append(w)
+            for label, skip in variants.items():
+                for k, (mod, name) in steps.items():
+                    setattr(mod, name, cached(originals[k]) if k == skip else originals[k])
+                calibrate.calibrate_camera(obj, img, SIZE)  # fills the cache (and compiles)
+                _, w, _ = _timed(lambda: calibrate.calibrate_camera(obj, img, SIZE))
+                times[label].append(w)
+    finally:
+        for k, (mod, name) in steps.items():
+            setattr(mod, name, originals[k])
+    t = {k: np.asarray(v) * 1e3 for k, v in times.items()}
+    # Medians of the differences within each repeat: steadier than differences of medians.
+    cost = {k: float(np.median(t["full"] - t[k])) for k in steps}
+    return float(np.median(t["cv2"])), float(np.median(t["full"])), cost
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--views", type=int, nargs="+", default=[15, 50, 200, 1000])
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--first-calls", type=int, default=3, help="fresh processes for the first call")
     ap.add_argument("--cpus", type=int, nargs="+", help="run on these CPUs only (Linux affinity)")
+    ap.add_argument("--phases", action="store_true", help="where diffcam's warm time goes")
     args = ap.parse_args(argv)
     if args.cpus:  # every thread started so far (numpy's, OpenCV's), and those started later
         if not hasattr(os, "sched_setaffinity"):
@@ -97,6 +142,15 @@ def main(argv=None):
     print(f"load average at start: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs; running on "
           f"CPUs {cpus}")
     print("times in ms")
+    if args.phases:
+        print(f"{'views':>6} {'cv2':>8} {'diffcam':>8} {'ratio':>6} {'init':>7} {'solver':>7} "
+              f"{'result':>7} {'rest':>6} {'5x needs':>9}")
+        for v in args.views:
+            ref, full, cost = phases(v, max(args.repeats, 21))
+            print(f"{v:6d} {ref:8.2f} {full:8.2f} {ref / full:5.1f}x {cost['init']:7.2f} "
+                  f"{cost['solver']:7.2f} {cost['result']:7.2f} {full - sum(cost.values()):6.2f} "
+                  f"{ref / 5:9.2f}", flush=True)
+        return
     print(f"{'views':>6} {'cv2 wall':>9} {'ours wall':>9} {'ratio':>6} {'cv2 cpu':>8} "
           f"{'ours cpu':>8} {'ratio':>6} {'|drms| px':>10} {'|dK| px':>8} {'iters':>6}")
     for v in args.views:
