@@ -25,7 +25,8 @@ measured as the time saved when that step returns its output from a cache (the m
 of the difference to the full call of the same repeat), interleaved with full calls and with OpenCV.
 The rest (full call minus the three) is the input checks and padding, but the three costs do not add
 up exactly: a step that is skipped also changes how warm the caches and the clock are for the next
-one, so the rest can come out negative (at 15 views it did, by up to 0.6 ms).
+one, so the rest can come out negative (at 15 views, by up to 0.7 ms in the runs so far). With all
+four sizes it takes about 3 minutes.
 
     python benchmarks/bench_calibrate.py [--views 15 50 200 1000] [--repeats 7] [--first-calls 3]
                                          [--cpus 0] [--phases]
@@ -93,9 +94,15 @@ def phases(views, repeats):
              "result": (calibrate, "_mono_result")}
     originals = {k: getattr(mod, name) for k, (mod, name) in steps.items()}
 
-    def cached(f):
+    def cached(f):  # f's first output, for every later call (the inputs do not change)
         out = []
-        return lambda *a, **k: out[0] if out else out.append(f(*a, **k)) or out[0]
+
+        def g(*a, **k):
+            if not out:
+                out.append(f(*a, **k))
+            return out[0]
+
+        return g
 
     obj, img = synthetic_views(views, seed=views)
     o32, i32 = f32(obj), f32(img)
