@@ -247,7 +247,7 @@ def _eliminate(M, start, stop):
 
     # One pivot per pass. Two per pass (`unroll=2`) made no difference to the calibration's run time
     # (15 to 200 views, in one process, alternating) and cost about 0.1 s more compilation (of a
-    # 1.3-2.7 s first call at 15 views, on this session's fast and slow days).
+    # 1.3-2.7 s first call at 15 views, on fast and slow days of the development machine).
     return lax.fori_loop(start, stop, pivot, (M, jnp.ones(M.shape[:-2], bool)))
 
 
