@@ -21,6 +21,7 @@ deviations `sqrt(diag(sigma^2 (J^T J)^-1))` over the free parameters with
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -57,6 +58,7 @@ FIX_GROUPS = {
     "tilt": ("tau_x", "tau_y"),
 }
 LOSSES = lm.LOSSES
+COLUMN_GROUP = 8  # Jacobian columns per fenced group (`CameraModel.linearize_views`)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -149,27 +151,44 @@ class CameraModel:
             return jnp.concatenate([jnp.stack([xd, yd]), dxd, dyd])
 
         D = fenced(live, distort, x, y, a[5:5 + self.nd])
-        xd, yd, dxd, dyd = D[0], D[1], D[2:2 + m], D[2 + m:]
-        fx, a1, s = a[0], a[1], a[4]
-        tied = tie > 0
-        fy = jnp.where(tied, fx * a1, a1)
-        eu = fx * xd + s * yd + a[2] - uv[..., 0]
-        ev = fy * yd + a[3] - uv[..., 1]
-        z, o = jnp.zeros_like(x), jnp.ones_like(x)
-        Ju = [xd, z, o, z, yd] + [fx * dxd[2 + j] + s * dyd[2 + j] for j in range(self.nd)]
-        Jv = [jnp.where(tied, a1, 0.0) * yd, jnp.where(tied, fx, 1.0) * yd, z, o, z] + [
-            fy * dyd[2 + j] for j in range(self.nd)]
-        # d(u, v) / d(x, y), then through the perspective division to g = d(u, v) / d Xc; the
-        # rotation columns are R X x g, the translation columns g.
-        dudx, dudy = fx * dxd[0] + s * dyd[0], fx * dxd[1] + s * dyd[1]
-        dvdx, dvdy = fy * dyd[0], fy * dyd[1]
-        for J, gx, gy in ((Ju, dudx, dudy), (Jv, dvdx, dvdy)):
-            g = (gx * iz, gy * iz, -(gx * x + gy * y) * iz)
-            J += [Y[1] * g[2] - Y[2] * g[1], Y[2] * g[0] - Y[0] * g[2], Y[0] * g[1] - Y[1] * g[0]]
-            J += list(g)
-        cols = jnp.stack([jnp.concatenate([ju, jv], -1) for ju, jv in zip(Ju, Jv)], 1)
+
+        def columns(lo, hi, D, Y, x, y, iz, a, tie, uv):  # the residuals and columns lo .. hi - 1
+            xd, yd, dxd, dyd = D[0], D[1], D[2:2 + m], D[2 + m:]
+            fx, a1, s = a[0], a[1], a[4]
+            tied = tie > 0
+            fy = jnp.where(tied, fx * a1, a1)
+            eu = fx * xd + s * yd + a[2] - uv[..., 0]
+            ev = fy * yd + a[3] - uv[..., 1]
+            z, o = jnp.zeros_like(x), jnp.ones_like(x)
+            Ju = [xd, z, o, z, yd] + [fx * dxd[2 + j] + s * dyd[2 + j] for j in range(self.nd)]
+            Jv = [jnp.where(tied, a1, 0.0) * yd, jnp.where(tied, fx, 1.0) * yd, z, o, z] + [
+                fy * dyd[2 + j] for j in range(self.nd)]
+            # d(u, v) / d(x, y), then through the perspective division to g = d(u, v) / d Xc; the
+            # rotation columns are R X x g, the translation columns g.
+            dudx, dudy = fx * dxd[0] + s * dyd[0], fx * dxd[1] + s * dyd[1]
+            dvdx, dvdy = fy * dyd[0], fy * dyd[1]
+            for J, gx, gy in ((Ju, dudx, dudy), (Jv, dvdx, dvdy)):
+                g = (gx * iz, gy * iz, -(gx * x + gy * y) * iz)
+                J += [Y[1] * g[2] - Y[2] * g[1], Y[2] * g[0] - Y[0] * g[2], Y[0] * g[1] - Y[1] * g[0]]
+                J += list(g)
+            cols = jnp.stack([jnp.concatenate([ju, jv], -1) for ju, jv in zip(Ju[lo:hi], Jv[lo:hi])], 1)
+            return jnp.stack([eu, ev], -1), cols
+
+        # The columns in fenced groups of at most COLUMN_GROUP, for XLA's CPU runtime: it runs a
+        # graph of kernels on one thread while at most 8 of them are ready at once, and beyond that
+        # hands half of the ready ones to another thread. Assembled in one piece, the columns were
+        # 12-15 kernels ready together (one per column), and the solver's loop body moved between
+        # threads in every pass; in groups of 8, each group is one or two kernels and the body
+        # stays on one thread. Faster by 5-7 % at 15 views, 0-4 % at 50 and 200, 8-12 % at 1000
+        # (one process, alternating with the one-piece assembly); the results are bit-identical.
+        ops = (D, Y, x, y, iz, a, tie, uv)
+        k = 11 + self.nd
+        groups = [fenced(live, functools.partial(columns, lo, min(lo + COLUMN_GROUP, k)), *ops)
+                  for lo in range(0, k, COLUMN_GROUP)]
+        E = groups[0][0]  # (the other groups' residuals are dead code, which XLA removes)
+        cols = jnp.concatenate([c for _, c in groups], axis=1)
         T = jnp.pad(Jl, ((0, 0), (0, 3), (0, 3))) + jnp.pad(jnp.eye(3, dtype=Jl.dtype), ((3, 0), (3, 0)))
-        return jnp.stack([eu, ev], -1), cols, T
+        return E, cols, T
 
 
 def _so3_coefficients(t2):

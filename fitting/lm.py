@@ -248,7 +248,11 @@ def _eliminate(M, start, stop):
     # One pivot per pass. Two per pass (`unroll=2`) made no difference to the calibration's run time
     # (15 to 200 views, in one process, alternating) and cost about 0.1 s more compilation (of a
     # 1.3-2.7 s first call at 15 views, on fast and slow days of the development machine).
-    return lax.fori_loop(start, stop, pivot, (M, jnp.ones(M.shape[:-2], bool)))
+    # `ok` starts from the first pivot's test (which the first pass repeats), not from a constant:
+    # a constant is one more kernel with no inputs, ready at the start of the solver's loop body,
+    # and one too many there for XLA to run the body on one thread (see
+    # `fitting.calibrate.CameraModel.linearize_views`).
+    return lax.fori_loop(start, stop, pivot, (M, M[..., start, start] > 0))
 
 
 def _spd_solve(A, B):
