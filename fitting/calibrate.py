@@ -285,6 +285,15 @@ def _layout(distortion: str, fix, free):
 def _as_views(points, name, dim):
     """`points` as a sequence of `(N_i, dim)` float arrays: a `(V, N, dim)` array when every view has
     the same count (the usual case, one board with every corner found), else a list."""
+    if not isinstance(points, np.ndarray):
+        # A list of equal-sized views (OpenCV's layout) in one call, not one per view; views of
+        # different sizes (or bad input) are taken one by one below.
+        try:
+            stacked = np.asarray(points, dtype=float)
+        except (TypeError, ValueError):
+            stacked = None
+        if stacked is not None and stacked.ndim in (3, 4):
+            points = stacked
     if isinstance(points, np.ndarray) and points.ndim == 2:
         points = [points]
     if isinstance(points, np.ndarray) and points.ndim in (3, 4) and points.shape[-1] == dim and (
