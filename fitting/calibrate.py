@@ -129,7 +129,8 @@ class CameraModel:
         live = jnp.all(jnp.isfinite(a))
 
         def frame(R, t, X):  # (6, V, P): R X, then x, y and 1 / Z
-            Y = jnp.einsum("vij,vpj->ivp", R, X)
+            # (a sum of products, not an einsum: see `fitting.lm._step`)
+            Y = jnp.sum(R[:, :, None, :] * X[:, None, :, :], -1).transpose(1, 0, 2)
             Z = Y[2] + t[:, 2:3]
             # Behind the camera everything is NaN, the residual too (as `__call__` gives it): the
             # solver rejects such a step, and a start there is reported as non-finite.
