@@ -139,11 +139,11 @@ class CameraModel:
                                                   iz])])
 
         F = fenced(live, frame, R, t, X)
-        Y, x, y, iz = F[:3], F[3], F[4], F[5]
         m = 2 + self.nd
-        Em = jnp.eye(m, dtype=x.dtype)
+        Em = jnp.eye(m, dtype=F.dtype)
 
-        def distort(x, y, d):  # (2 + 2 m, V, P): xd, yd, then d/dx, d/dy, d/dd_j of each
+        def distort(F, d):  # (2 + 2 m, V, P): xd, yd, then d/dx, d/dy, d/dd_j of each
+            x, y = F[3], F[4]
             dist = lambda x, y, d: self.distortion(d).distort_xy(x, y)
             ones = jnp.ones_like(x)
             (xd, yd), (dxd, dyd) = jax.vmap(
@@ -151,9 +151,11 @@ class CameraModel:
                 out_axes=(None, 0))(Em[:, 0], Em[:, 1], Em[:, 2:])
             return jnp.concatenate([jnp.stack([xd, yd]), dxd, dyd])
 
-        D = fenced(live, distort, x, y, a[5:5 + self.nd])
+        # F is passed whole to the fences: slices of it as operands would be kernels of their own.
+        D = fenced(live, distort, F, a[5:5 + self.nd])
 
-        def columns(lo, hi, D, Y, x, y, iz, a, tie, uv):  # the residuals and columns lo .. hi - 1
+        def columns(lo, hi, D, F, a, tie, uv):  # the residuals and columns lo .. hi - 1
+            Y, x, y, iz = F[:3], F[3], F[4], F[5]
             xd, yd, dxd, dyd = D[0], D[1], D[2:2 + m], D[2 + m:]
             fx, a1, s = a[0], a[1], a[4]
             tied = tie > 0
@@ -182,7 +184,7 @@ class CameraModel:
         # threads in every pass; in groups of 8, each group is one or two kernels and the body
         # stays on one thread. Faster by 5-7 % at 15 views, 0-4 % at 50 and 200, 8-12 % at 1000
         # (one process, alternating with the one-piece assembly); the results are bit-identical.
-        ops = (D, Y, x, y, iz, a, tie, uv)
+        ops = (D, F, a, tie, uv)
         k = 11 + self.nd
         groups = [fenced(live, functools.partial(columns, lo, min(lo + COLUMN_GROUP, k)), *ops)
                   for lo in range(0, k, COLUMN_GROUP)]
