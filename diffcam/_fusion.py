@@ -19,6 +19,20 @@ def fenced(pred, fn, *operands):
     `pred` must be a run-time value (e.g. "the focal length is finite"): a constant would be folded
     away together with the boundary.
     """
-    shapes = jax.eval_shape(fn, *operands)
-    fill = lambda t: jnp.full(t.shape, jnp.nan if jnp.issubdtype(t.dtype, jnp.inexact) else 0, t.dtype)
-    return lax.cond(pred, fn, lambda *_: jax.tree.map(fill, shapes), *operands)
+    # The fill branch takes its shapes from the trace of `fn` that `lax.cond` makes first, rather
+    # than from a trace of its own (`jax.eval_shape`): fn is traced once, not twice (compile time is
+    # part of every first call).
+    shapes = []
+
+    def branch(*ops):
+        out = fn(*ops)
+        shapes.append(jax.tree.map(lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x)),
+                                   out))
+        return out
+
+    def fill(*ops):
+        spec = shapes[-1] if shapes else jax.eval_shape(fn, *ops)
+        return jax.tree.map(lambda t: jnp.full(t.shape, jnp.nan if jnp.issubdtype(t.dtype, jnp.inexact)
+                                               else 0, t.dtype), spec)
+
+    return lax.cond(pred, branch, fill, *operands)
