@@ -21,7 +21,8 @@ def fenced(pred, fn, *operands):
     """
     # The fill branch takes its shapes from the trace of `fn` that `lax.cond` makes first, rather
     # than from a trace of its own (`jax.eval_shape`): fn is traced once, not twice (compile time is
-    # part of every first call).
+    # part of every first call). The fallback is for `lax.cond` calling the fill branch alone (a
+    # concrete false `pred` under `jax.disable_jit`).
     shapes = []
 
     def branch(*ops):

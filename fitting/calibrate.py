@@ -120,7 +120,9 @@ class CameraModel:
           `2 + nd` tangents.
         - The camera-frame points and the distortion with its derivatives are materialised behind
           fences (`diffcam._fusion.fenced`). Without them XLA computes the whole chain again inside
-          each of the ~30 columns it assembles.
+          each of the ~30 columns it assembles. The columns are assembled behind fences too, in
+          groups (see below). Where `a` is not finite, everything is NaN, the constant columns
+          too (where `jax.jacfwd` would give their 0 and 1); the solver stops there either way.
         """
         X, uv, tie = data
         tie = tie[0]  # one camera: the same aspect-ratio tie for every view (as calibrate_camera sets)
@@ -183,7 +185,8 @@ class CameraModel:
         # 12-15 kernels ready together (one per column), and the solver's loop body moved between
         # threads in every pass; in groups of 8, each group is one or two kernels and the body
         # stays on one thread. Faster by 5-7 % at 15 views, 0-4 % at 50 and 200, 8-12 % at 1000
-        # (one process, alternating with the one-piece assembly); the results are bit-identical.
+        # (one process, alternating with the one-piece assembly); the columns are equal to rounding
+        # (2e-15 relative at most, bit-identical for opencv5), and so are the calibrations.
         ops = (D, F, a, tie, uv)
         k = 11 + self.nd
         groups = [fenced(live, functools.partial(columns, lo, min(lo + COLUMN_GROUP, k)), *ops)

@@ -232,7 +232,7 @@ def _eliminate(M, start, stop):
     """Gauss-Jordan elimination without pivoting on the pivots `start .. stop - 1` of the augmented
     matrices `M (..., m, c)`, one pivot per pass of a `fori_loop`: each pivot row is divided by its
     pivot and its column cleared from every other row. Returns `M` and whether every pivot was
-    positive (else the matrix was not positive definite).
+    positive (else the matrix was not positive definite). Needs `start < stop`.
     """
 
     def pivot(k, carry):
