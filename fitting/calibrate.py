@@ -460,9 +460,11 @@ class CalibrationResult:
 def _schur_cov(U, V, W, mask, s2):
     """sigma^2 S^-1 on the free shared parameters, S the Schur complement of the pose blocks."""
     free = mask > 0
+    ix = np.flatnonzero(free)
+    ix = (ix[:, None], ix)
     Vinv = np.linalg.inv(V)
     S = U - (W @ Vinv @ np.swapaxes(W, 1, 2)).sum(0)  # (matmul: 10x faster than a 3-way einsum)
-    Sf = S[np.ix_(free, free)]
+    Sf = S[ix]
     d = np.sqrt(np.abs(np.diag(Sf)))
     d = np.where(d > 0, d, 1.0)
     Sn = Sf / d[:, None] / d[None, :]
@@ -470,7 +472,7 @@ def _schur_cov(U, V, W, mask, s2):
     rcond = ev[0] / ev[-1] if ev[-1] > 0 else 0.0
     cov = np.zeros_like(U)
     if rcond > 0:
-        cov[np.ix_(free, free)] = s2 * np.linalg.inv(Sn) / d[:, None] / d[None, :]
+        cov[ix] = s2 * np.linalg.inv(Sn) / d[:, None] / d[None, :]
     return cov, rcond, Vinv
 
 

@@ -161,9 +161,13 @@ def _dlt(a, c, s, w):
     V = w.shape[0]
     x, y = a[0, ..., 0], a[0, ..., 1]
     u, v = a[1, ..., 0], a[1, ..., 1]
-    f = w[..., None] * np.stack([np.ones_like(u), u, v, u * u + v * v], axis=-1)  # (V, P, 4)
+    f = np.empty(u.shape + (4,))  # (V, P, 4), filled in place (cheaper than np.stack)
+    f[..., 0], f[..., 1], f[..., 2], f[..., 3] = 1.0, u, v, u * u + v * v
+    f *= w[..., None]
     # The six distinct entries of p p^T, then all four moment matrices in one (V, 4, 6) product.
-    pp = np.stack([x * x, x * y, x, y * y, y, np.ones_like(x)], axis=-1)
+    pp = np.empty(x.shape + (6,))
+    pp[..., 0], pp[..., 1], pp[..., 2] = x * x, x * y, x
+    pp[..., 3], pp[..., 4], pp[..., 5] = y * y, y, 1.0
     S = (np.swapaxes(f, -1, -2) @ pp)[..., _SYM3]  # (V, 4, 3, 3)
     M = np.zeros((V, 9, 9))
     M[:, :3, :3] = M[:, 3:6, 3:6] = S[:, 0]
@@ -325,7 +329,15 @@ def poses_from_homographies(K, H, plane_T=None) -> np.ndarray:
     With `plane_T` (`(V, 4, 4)`, from `plane_frames`), the poses are of the object frame rather than
     the plane's.
     """
-    M = np.linalg.solve(K, H)
+    K = np.asarray(K, float)
+    if K[1, 0] == 0 and K[2, 0] == 0 and K[2, 1] == 0 and K[2, 2] == 1:
+        # Upper triangular with K[2, 2] = 1 (OpenCV's layout): its inverse written out.
+        fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+        Kinv = np.array([[1 / fx, -s / (fx * fy), (s * cy - cx * fy) / (fx * fy)],
+                         [0.0, 1 / fy, -cy / fy], [0.0, 0.0, 1.0]])
+        M = Kinv @ H
+    else:
+        M = np.linalg.solve(K, H)
     n = np.linalg.norm(M[:, :, :2], axis=1)
     lam = 2.0 / (n[:, 0] + n[:, 1])
     lam = np.where(M[:, 2, 2] < 0, -lam, lam)  # the board must lie in front of the camera
