@@ -460,8 +460,8 @@ class CalibrationResult:
 def _schur_cov(U, V, W, mask, s2):
     """sigma^2 S^-1 on the free shared parameters, S the Schur complement of the pose blocks."""
     free = mask > 0
-    ix = np.flatnonzero(free)
-    ix = (ix[:, None], ix)
+    i = np.flatnonzero(free)
+    ix = (i[:, None], i)  # the free rows and columns (cheaper than np.ix_)
     Vinv = np.linalg.inv(V)
     S = U - (W @ Vinv @ np.swapaxes(W, 1, 2)).sum(0)  # (matmul: 10x faster than a 3-way einsum)
     Sf = S[ix]

@@ -329,15 +329,11 @@ def poses_from_homographies(K, H, plane_T=None) -> np.ndarray:
     With `plane_T` (`(V, 4, 4)`, from `plane_frames`), the poses are of the object frame rather than
     the plane's.
     """
+    # K^-1 written out (cheaper than a LAPACK solve): the cross products of K's rows, r1 x r2,
+    # r2 x r0 and r0 x r1, are the columns of its adjugate.
     K = np.asarray(K, float)
-    if K[1, 0] == 0 and K[2, 0] == 0 and K[2, 1] == 0 and K[2, 2] == 1:
-        # Upper triangular with K[2, 2] = 1 (OpenCV's layout): its inverse written out.
-        fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
-        Kinv = np.array([[1 / fx, -s / (fx * fy), (s * cy - cx * fy) / (fx * fy)],
-                         [0.0, 1 / fy, -cy / fy], [0.0, 0.0, 1.0]])
-        M = Kinv @ H
-    else:
-        M = np.linalg.solve(K, H)
+    C = np.cross(K[[1, 2, 0]], K[[2, 0, 1]])
+    M = (C.T / (K[0] @ C[0])) @ H
     n = np.linalg.norm(M[:, :, :2], axis=1)
     lam = 2.0 / (n[:, 0] + n[:, 1])
     lam = np.where(M[:, 2, 2] < 0, -lam, lam)  # the board must lie in front of the camera
