@@ -585,6 +585,7 @@ def calibrate_camera(
     xtol: float = 1e-10,
     ftol: float = 1e-12,
     gtol: float = 1e-10,
+    sigma_tol: float = 5e-4,
 ) -> CalibrationResult:
     """Calibrate a camera from views of a planar target, like `cv2.calibrateCamera`.
 
@@ -607,7 +608,10 @@ def calibrate_camera(
       (1.4826 * the median absolute coordinate error) are removed and the problem re-solved, until the
       set is stable (at most 5 rounds).
     - `camera_matrix`, `dist_coeffs`: an initial guess (OpenCV's CALIB_USE_INTRINSIC_GUESS).
-    - `max_iter`, `xtol`, `ftol`, `gtol`: the Levenberg-Marquardt stopping criteria.
+    - `max_iter`, `xtol`, `ftol`, `gtol`, `sigma_tol`: the Levenberg-Marquardt stopping criteria
+      (`fitting.lm`): at most `max_iter` iterations; stop on a relative step below `xtol`, a
+      relative cost decrease below `ftol`, a scaled gradient below `gtol`, or when the next step
+      would move no parameter by more than `sigma_tol` of its standard deviation (0: off).
 
     **Returns:** a `CalibrationResult`. Raises `ValueError` (or its subclass
     `fitting.zhang.DegenerateViewsError`) for bad or insufficient input; a solution the data do not
@@ -638,7 +642,7 @@ def calibrate_camera(
     data = (X, uv, np.full(len(X), float(tie)))
     solve = lambda a, p, w: lm.structured_lm(
         model, a, p, data, w, mask=mask, loss=loss, loss_scale=loss_scale, max_iter=max_iter,
-        xtol=xtol, ftol=ftol, gtol=gtol)
+        xtol=xtol, ftol=ftol, gtol=gtol, sigma_tol=sigma_tol)
     sol = solve(a0, poses0, w)
     rejected: list = []
     if reject_outliers is not None:

@@ -44,6 +44,19 @@ calibration, that step would move each parameter by at most `sqrt(ftol * 2N)` of
 that is clearly negative (rounding garbage from a nearly singular damped system) never stops it: that
 step is tried, as any other.
 
+A fourth test, `sigma_tol`, is scale-free: it stops when the next step's predicted decrease is at most
+`sigma_tol^2 sigma^2`, with `sigma^2 = cost / dof` the noise estimate (`dof`: the residual components
+with a weight minus the free parameters). For a damped step `h` that prediction is at least `h.A h`,
+and `|h_j| <= sqrt(h.A h) sqrt((A^-1)_jj)` for every parameter j, so the step not taken would move no
+parameter (nor any linear combination of them) by more than `sigma_tol` of its standard deviation
+`sigma sqrt((A^-1)_jj)`. Near the end of a calibration the iteration converges linearly, each step
+about 100x smaller than the one before (15 to 1000 views), so the distance to the minimum is about
+that step. The `ftol` bound above, in the same units, grows with the number of points instead.
+`calibrate_camera` sets `sigma_tol = 5e-4`; on the benchmark's synthetic views that stops one pass
+earlier than the `ftol` tests alone at 15, 50 and 1000 views (6 -> 5 iterations at 15, 5 -> 4 at 50
+and 1000, 4 at 200), with every intrinsic parameter within 1e-4 of its sigma of the minimum that the
+iteration reaches with every test off, and the rms within 1e-12 px of it.
+
 Robust losses act on each point's squared residual norm `s` (a point is one 2-vector): the cost is
 `sum w * rho(s)` and each iteration solves the reweighted normal equations with weights `rho'(s)`
 (iteratively reweighted least squares, whose fixed points are the stationary points of the robust cost).
@@ -80,6 +93,7 @@ ZERO_COST = 4
 STALLED = 5
 MAX_ITER = 6
 NONFINITE = 7
+SIGMA_TOL = 8
 
 STOP_MESSAGES = {
     RUNNING: "running",
@@ -90,8 +104,10 @@ STOP_MESSAGES = {
     STALLED: "converged: no step decreases the cost at floating-point precision",
     MAX_ITER: "not converged: reached max_iter iterations",
     NONFINITE: "not converged: non-finite residuals or Jacobian at the initial point",
+    SIGMA_TOL: "converged: the next step would move no parameter by more than sigma_tol of its "
+               "standard deviation",
 }
-CONVERGED_CODES = (XTOL, FTOL, GTOL, ZERO_COST, STALLED)
+CONVERGED_CODES = (XTOL, FTOL, GTOL, ZERO_COST, STALLED, SIGMA_TOL)
 
 
 def robust_rho(s: Float[Array, "*b"], loss: str, scale) -> tuple[Array, Array]:
@@ -362,7 +378,7 @@ def compiler_options() -> dict:
 
 
 def _lm_impl(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xtol, ftol, gtol,
-             lam0):
+             lam0, sigma_tol, n_used):
     """The whole Levenberg-Marquardt iteration as one compiled `while_loop`.
 
     The model is evaluated at one place only, the trial point of each pass (the first pass
@@ -375,6 +391,8 @@ def _lm_impl(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xt
     zeros = lambda *s: jnp.zeros(s, f)
     # The residuals' shape from one view's residual function: far cheaper to trace than the blocks.
     P, k = jax.eval_shape(fn, shared0, views0[0], jax.tree.map(lambda x: x[0], data)).shape
+    # Degrees of freedom of the noise estimate sigma^2 = cost / dof (`n_used` points with a weight).
+    dof = k * n_used - jnp.sum(mask) - nv * p
 
     def body(st):
         # (ha, hb, pred): the step from the kept point and its predicted decrease, computed at the
@@ -403,12 +421,15 @@ def _lm_impl(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xt
         ha, hb, pred = _step(N, n, mask, lam)
         # |pred|: a damped step predicts a decrease >= 0; a clearly negative one is rounding garbage
         # from a nearly singular system (it must be tried, not trusted), a tiny one is a minimum.
-        flat = jnp.isfinite(pred + jnp.sum(ha) + jnp.sum(hb)) & (jnp.abs(pred) <= ftol * cost1)
+        step_next_ok = jnp.isfinite(pred + jnp.sum(ha) + jnp.sum(hb))
+        flat = step_next_ok & (jnp.abs(pred) <= ftol * cost1)
+        # The sigma_tol test: |pred| <= sigma_tol^2 sigma^2 with sigma^2 = cost / dof (see above).
+        near = step_next_ok & (dof > 0) & (jnp.abs(pred) * dof <= sigma_tol**2 * cost1)
         stop_accepted = jnp.select(
-            [cost1 == 0, small, (cost - cost1 <= ftol * cost) | flat, gs <= gtol],
-            [ZERO_COST, XTOL, FTOL, GTOL], RUNNING)
-        stop_first = jnp.select([~finite, cost1 == 0, gs <= gtol, flat],
-                                [NONFINITE, ZERO_COST, GTOL, FTOL], RUNNING)
+            [cost1 == 0, small, near, (cost - cost1 <= ftol * cost) | flat, gs <= gtol],
+            [ZERO_COST, XTOL, SIGMA_TOL, FTOL, GTOL], RUNNING)
+        stop_first = jnp.select([~finite, cost1 == 0, gs <= gtol, near, flat],
+                                [NONFINITE, ZERO_COST, GTOL, SIGMA_TOL, FTOL], RUNNING)
         stop = jnp.where(first, stop_first, jnp.where(accept, stop_accepted, RUNNING))
         stop = jnp.where((stop == RUNNING) & (lam > 1e16), STALLED, stop)
         stop = jnp.where((stop == RUNNING) & (it >= max_iter), MAX_ITER, stop)
@@ -471,6 +492,7 @@ def structured_lm(
     ftol: float = 1e-14,
     gtol: float = 1e-12,
     lam0: float = 1e-6,
+    sigma_tol: float = 0.0,
 ) -> LMSolution:
     """Minimise `sum_i sum_j w_ij rho(|fn(shared, views[i], data[i])[j]|^2)` by Schur-complement LM.
 
@@ -484,9 +506,10 @@ def structured_lm(
     - `weights`: `(V, P)` per-point weights; 0 marks padding or rejected points.
     - `mask`: `(n,)` 1 for a free shared parameter, 0 for a fixed one (default: all free).
     - `loss`, `loss_scale`: robust loss (see `robust_rho`) and its scale in residual units.
-    - `max_iter`, `xtol`, `ftol`, `gtol`: stopping criteria (see the module docstring); `lam0`: initial
-      damping relative to the diagonal. `max_iter=0` evaluates the start only (stop `MAX_ITER`
-      unless the start already satisfies a test).
+    - `max_iter`, `xtol`, `ftol`, `gtol`, `sigma_tol`: stopping criteria (see the module docstring;
+      `sigma_tol = 0` turns its test off); `lam0`: initial damping relative to the diagonal.
+      `max_iter=0` evaluates the start only (stop `MAX_ITER` unless the start already satisfies a
+      test).
 
     **Returns:** an `LMSolution`; `stop` holds the reason (see `STOP_MESSAGES`).
     """
@@ -494,7 +517,12 @@ def structured_lm(
         raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
     if int(max_iter) < 0:
         raise ValueError(f"max_iter must be >= 0, got {max_iter}")
+    if not (np.isfinite(sigma_tol) and sigma_tol >= 0):
+        raise ValueError(f"sigma_tol must be a finite number >= 0, got {sigma_tol}")
     shared0 = np.asarray(shared0, np.float64)
+    # The points that count (sigma_tol's degrees of freedom); a float, so that a new count does
+    # not compile the solver again.
+    n_used = float(np.count_nonzero(np.asarray(weights) > 0))
     if mask is None:
         mask = np.ones_like(shared0)
     f64 = lambda x: x.astype(jnp.float64) if isinstance(x, jax.Array) else np.asarray(x, np.float64)
@@ -503,7 +531,7 @@ def structured_lm(
         # jnp.asarray per argument (0.6 ms of a 5 ms calibration at 15 views).
         sol = _solve(fn, loss, shared0, f64(views0), jax.tree.map(f64, data), f64(weights),
                      f64(mask), float(loss_scale), int(max_iter), float(xtol), float(ftol),
-                     float(gtol), float(lam0))
+                     float(gtol), float(lam0), float(sigma_tol), n_used)
         return jax.tree.map(np.asarray, sol)
 
 

@@ -59,13 +59,15 @@ def test_matches_opencv_rms_and_parameters(views):
 
 @pytest.mark.parametrize("loss", ["l2", "huber"])
 def test_default_stop_is_at_the_minimum(views, loss):
-    # The default stopping tests (ftol: the last step's, or the next step's predicted, relative cost
+    # The default stopping tests (sigma_tol: the next step would move no parameter by more than
+    # 5e-4 of its sigma; ftol: the last step's, or the next step's predicted, relative cost
     # decrease) leave every parameter within a tiny fraction of its sigma of where the iteration
     # stops when no test can stop it before the cost stalls at rounding. Huber: the IRLS path, which
     # converges linearly.
     obj, img = views
     res = calibrate_camera(obj, img, SIZE, loss=loss)
-    full = calibrate_camera(obj, img, SIZE, loss=loss, xtol=0.0, ftol=0.0, gtol=0.0, max_iter=60)
+    full = calibrate_camera(obj, img, SIZE, loss=loss, xtol=0.0, ftol=0.0, gtol=0.0, sigma_tol=0.0,
+                            max_iter=60)
     assert res.converged and full.converged, (res.reason, full.reason)
     assert full.iterations > res.iterations
     K, Kf, std = res.camera_matrix, full.camera_matrix, res.std_intrinsics
@@ -74,7 +76,18 @@ def test_default_stop_is_at_the_minimum(views, loss):
     assert np.max(np.abs(got - want) / std[:9]) < 1e-3
     poses, poses_full = np.c_[res.rvecs, res.tvecs], np.c_[full.rvecs, full.tvecs]
     assert np.max(np.abs(poses - poses_full) / res.std_extrinsics) < 1e-3
-    assert abs(res.rms - full.rms) <= 1e-12 * full.rms
+    # sigma_tol's bound on the cost still to gain, (5e-4 sigma)^2 with sigma^2 = SSE / dof, is a bound
+    # of sigma_tol^2 / (2 dof) on the relative rms (twice that here, for the steps after the next).
+    n = sum(len(x) for x in img)
+    dof = 2 * n - (9 + 6 * len(img))
+    assert 0 <= res.rms - full.rms <= 2 * 5e-4**2 / (2 * dof) * full.rms
+    if loss == "l2":
+        # The sigma_tol test is what stops it, an iteration before the ftol tests alone would; those
+        # stop within 1e-12 of the rms.
+        assert res.reason == lm.stop_message(lm.SIGMA_TOL)
+        old = calibrate_camera(obj, img, SIZE, loss=loss, sigma_tol=0.0)
+        assert old.converged and old.iterations > res.iterations, (old.reason, old.iterations)
+        assert abs(old.rms - full.rms) <= 1e-12 * full.rms
 
 
 @pytest.mark.parametrize("fix,flags", [
@@ -115,9 +128,11 @@ def test_different_corner_counts_and_x64_independent(views):
 
 
 def test_many_views_match_opencv():
-    # The suite's other calibrations have at most 15 views; the benchmark runs 50 to 1000.
+    # The suite's other calibrations have at most 15 views; the benchmark runs 50 to 1000. At the
+    # minimum, to 1e-6: sigma_tol off, as OpenCV runs with tight criteria (the default stops within
+    # 5e-4 sigma of it, test_default_stop_is_at_the_minimum).
     obj, img = synthetic_views(40, seed=40)
-    res = calibrate_camera(obj, img, SIZE)
+    res = calibrate_camera(obj, img, SIZE, sigma_tol=0.0)
     rms, K, D, *_ = cv2.calibrateCamera(f32(obj), f32(img), SIZE, None, None, criteria=TIGHT)
     assert res.converged and abs(res.rms - rms) <= 1e-6
     np.testing.assert_allclose(res.camera_matrix, K, atol=1e-3)
@@ -214,11 +229,14 @@ def test_initialisation_paths(views):
     obj, img = views
     Rt, _ = cv2.Rodrigues(np.array([0.3, -0.2, 0.1]))
     tilted = [o @ Rt.T + np.array([10.0, -5.0, 20.0]) for o in obj]
-    ref, res = calibrate_camera(obj, img, SIZE), calibrate_camera(tilted, img, SIZE)
+    # sigma_tol off: the two starts are compared at the minimum, not where the default stops (within
+    # 5e-4 sigma of it, from either side).
+    ref = calibrate_camera(obj, img, SIZE, sigma_tol=0.0)
+    res = calibrate_camera(tilted, img, SIZE, sigma_tol=0.0)
     assert res.converged, res.reason
     assert abs(res.rms - ref.rms) <= 1e-9
     np.testing.assert_allclose(res.camera_matrix, ref.camera_matrix, rtol=1e-8)
-    # Two starts stop at the same minimum to within the stopping tolerances (k2 moves ~1e-7).
+    # Two starts stop at the same minimum to within the ftol tests (k2 moves ~1e-7).
     np.testing.assert_allclose(res.dist_coeffs, ref.dist_coeffs, atol=1e-6)
     R0, _ = cv2.Rodrigues(ref.rvecs[4])
     R1, _ = cv2.Rodrigues(res.rvecs[4])
@@ -281,6 +299,8 @@ def test_bad_input():
         calibrate_camera(obj[:1], img[:1], SIZE)  # Zhang needs >= 2 views (zero skew)
     with pytest.raises(ValueError, match="image_size"):
         calibrate_camera(obj, img, (0, 480))
+    with pytest.raises(ValueError, match="sigma_tol"):
+        calibrate_camera(obj, img, SIZE, sigma_tol=-1e-3)
     # A view whose corners are one row of the board (collinear): the closed form names it.
     obj5, img5 = synthetic_views(5, seed=2)
     row = [o[:9] for o in obj5], [p[:9] for p in img5]
@@ -420,7 +440,8 @@ def test_hand_jacobian_matches_jacfwd():
 
 def test_fisheye_matches_opencv_fisheye_calibrate():
     # A fisheye lens (Kannala-Brandt k1..k4) on 13 synthetic views, 0.2 px noise: the same minimum as
-    # cv2.fisheye.calibrate (skew fixed, extrinsics recomputed) from diffcam's own initialisation.
+    # cv2.fisheye.calibrate (skew fixed, extrinsics recomputed) from diffcam's own initialisation
+    # (sigma_tol off: at the minimum, as OpenCV runs with tight criteria).
     K = np.array([[420.0, 0.0, 322.0], [0.0, 418.0, 236.0], [0.0, 0.0, 1.0]])
     D = np.array([0.05, -0.02, 0.01, -0.004])
     rng = np.random.default_rng(3)
@@ -435,7 +456,7 @@ def test_fisheye_matches_opencv_fisheye_calibrate():
             continue
         obj.append(X.astype(np.float32).astype(float))
         img.append((p + rng.normal(size=p.shape) * 0.2).astype(np.float32).astype(float))
-    res = calibrate_camera(obj, img, SIZE, distortion="fisheye")
+    res = calibrate_camera(obj, img, SIZE, distortion="fisheye", sigma_tol=0.0)
     assert res.converged, res.reason
     flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
     rms, K2, D2, _, _ = cv2.fisheye.calibrate([x[None].astype(np.float32) for x in obj],
