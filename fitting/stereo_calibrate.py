@@ -154,6 +154,7 @@ def stereo_calibrate(
     xtol: float = 1e-10,
     ftol: float = 1e-12,
     gtol: float = 1e-10,
+    sigma_tol: float = 5e-4,
 ) -> StereoCalibrationResult:
     """Calibrate a stereo rig from synchronised views of a planar target, like `cv2.stereoCalibrate`.
 
@@ -166,7 +167,8 @@ def stereo_calibrate(
     - `fix_intrinsic`: hold both cameras' intrinsics and distortion at the given
       `camera_matrix_left/right`, `dist_coeffs_left/right` (OpenCV's CALIB_FIX_INTRINSIC) and estimate
       the rig only. Otherwise given matrices are initial guesses and everything is refined jointly.
-    - `max_iter`, `xtol`, `ftol`, `gtol`: the Levenberg-Marquardt stopping criteria.
+    - `max_iter`, `xtol`, `ftol`, `gtol`, `sigma_tol`: the Levenberg-Marquardt stopping criteria, as
+      in `calibrate_camera` (for each camera's start and for the joint refinement).
 
     **Returns:** a `StereoCalibrationResult`.
     """
@@ -177,7 +179,7 @@ def stereo_calibrate(
     if fix_intrinsic and (camera_matrix_left is None or camera_matrix_right is None):
         raise ValueError("fix_intrinsic=True needs camera_matrix_left and camera_matrix_right")
     kw = dict(distortion=distortion, fix=fix, free=free, loss=loss, loss_scale=loss_scale,
-              max_iter=max_iter, xtol=xtol, ftol=ftol, gtol=gtol)
+              max_iter=max_iter, xtol=xtol, ftol=ftol, gtol=gtol, sigma_tol=sigma_tol)
     all_fixed = tuple(names)
     if fix_intrinsic:
         kw_fixed = dict(kw, fix=tuple(kw["fix"]) + all_fixed, free=())
@@ -214,7 +216,8 @@ def stereo_calibrate(
     # numpy in, numpy out: structured_lm runs in float64 whatever the caller's setting.
     data = (X, uvl, uvr, np.full(len(X), float(tie)))
     sol = lm.structured_lm(smodel, a0, poses0, data, w, mask=full_mask, loss=loss,
-                           loss_scale=loss_scale, max_iter=max_iter, xtol=xtol, ftol=ftol, gtol=gtol)
+                           loss_scale=loss_scale, max_iter=max_iter, xtol=xtol, ftol=ftol, gtol=gtol,
+                           sigma_tol=sigma_tol)
     n = model.n
     a = sol.shared
     P = X.shape[1]
