@@ -6,7 +6,9 @@ runs while the other's threads are still spinning), their ratios, |rms - OpenCV'
 difference between the camera matrices (px) and the iteration counts; then the first call in a fresh
 Python process (a subprocess, compilation included, imports excluded, the persistent compilation cache
 off), also in wall and CPU time. diffcam runs with its defaults, OpenCV with tight stopping criteria
-(COUNT+EPS, 1000, 1e-15), so that both reach the same minimum.
+(COUNT+EPS, 1000, 1e-15), so that OpenCV reaches the minimum; diffcam's default `sigma_tol` stops
+within 5e-4 of each parameter's sigma of it (|dK| about 1e-4 px; `sigma_tol=0` gives 2e-5 px and one
+more iteration at 15, 50 and 1000 views).
 
 On a shared machine the wall-clock numbers depend on the load (printed); the CPU times much less.
 

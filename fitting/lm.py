@@ -49,9 +49,10 @@ A fourth test, `sigma_tol`, is scale-free: it stops when the next step's predict
 with a weight minus the free parameters). For a damped step `h` that prediction is at least `h.A h`,
 and `|h_j| <= sqrt(h.A h) sqrt((A^-1)_jj)` for every parameter j, so the step not taken would move no
 parameter (nor any linear combination of them) by more than `sigma_tol` of its standard deviation
-`sigma sqrt((A^-1)_jj)`. Near the end of a calibration the iteration converges linearly, each step
-about 100x smaller than the one before (15 to 1000 views), so the distance to the minimum is about
-that step. The `ftol` bound above, in the same units, grows with the number of points instead.
+`sigma sqrt((A^-1)_jj)`. Near the end of a calibration the iteration converges linearly, the
+distance to the minimum (in sigmas, the largest over all parameters) shrinking 8-50x per iteration on
+the benchmark's synthetic views (15 to 1000 views), so that distance is within about 15 % of the step
+not taken. The `ftol` bound above, in the same units, grows with the number of points instead.
 `calibrate_camera` sets `sigma_tol = 5e-4`; on the benchmark's synthetic views that stops one pass
 earlier than the `ftol` tests alone at 15, 50 and 1000 views (6 -> 5 iterations at 15, 5 -> 4 at 50
 and 1000, 4 at 200), with every intrinsic parameter within 1e-4 of its sigma of the minimum that the
