@@ -55,8 +55,8 @@ the benchmark's synthetic views (15 to 1000 views), so that distance is within a
 not taken. The `ftol` bound above, in the same units, grows with the number of points instead.
 `calibrate_camera` sets `sigma_tol = 5e-4`; on the benchmark's synthetic views that stops one pass
 earlier than the `ftol` tests alone at 15, 50 and 1000 views (6 -> 5 iterations at 15, 5 -> 4 at 50
-and 1000, 4 at 200), with every intrinsic parameter within 1e-4 of its sigma of the minimum that the
-iteration reaches with every test off, and the rms within 1e-12 px of it.
+and 1000, 4 at 200), with every intrinsic parameter within about 1e-4 of its sigma of the minimum
+that the iteration reaches with every test off, and the rms within 1e-12 px of it.
 
 Robust losses act on each point's squared residual norm `s` (a point is one 2-vector): the cost is
 `sum w * rho(s)` and each iteration solves the reweighted normal equations with weights `rho'(s)`
