@@ -162,3 +162,30 @@ def test_nearly_singular_problem_does_not_stop_on_a_garbage_prediction():
     # A minimum: iterating on from it, with fresh damping and no tolerances, finds nothing lower.
     more = run(sol.shared, sol.views, xtol=0.0, ftol=0.0, gtol=0.0, max_iter=400)
     assert float(more.cost) >= float(sol.cost) * (1 - 1e-10)
+
+
+def test_sigma_tol_stops_within_that_fraction_of_each_sigma():
+    # The sigma_tol test on the generic solver: it is what stops the iteration, and the distance that
+    # is left to the minimum is below sigma_tol of each parameter's sigma, sigma^2 (J^T J)^-1 with
+    # sigma^2 = cost / dof (the points of weight 0 do not count).
+    a, b, d = _problem(2)
+    w = np.ones(d.shape[:2])
+    w[3, 12:] = 0.0
+    a0, b0 = a + np.array([0.2, -0.1, 0.05]), b * 1.1
+    run = lambda **k: lm.structured_lm(Circles(), a0, b0, jnp.asarray(d), w, xtol=0.0, ftol=0.0,
+                                       gtol=0.0, **k)
+    full = run(max_iter=100)
+    assert int(full.stop) != lm.SIGMA_TOL  # off by default
+    tol = 1e-2
+    sol = run(sigma_tol=tol)
+    assert int(sol.stop) == lm.SIGMA_TOL, lm.stop_message(sol.stop)
+    assert sol.iterations < full.iterations
+    n, (nv, p) = a.size, b.shape
+    A = np.zeros((n + nv * p, n + nv * p))
+    A[:n, :n] = full.U
+    for i in range(nv):
+        s = slice(n + p * i, n + p * (i + 1))
+        A[s, s], A[:n, s], A[s, :n] = full.V[i], full.W[i], full.W[i].T
+    sd = np.sqrt(np.diag(np.linalg.inv(A)) * float(full.cost) / (2 * w.sum() - n - nv * p))
+    left = np.r_[sol.shared - full.shared, (sol.views - full.views).ravel()] / sd
+    assert 0 < np.max(np.abs(left)) < tol
