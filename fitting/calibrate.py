@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -457,8 +458,9 @@ class CalibrationResult:
         return _full_covariance(U, V, W, mask, s2)
 
 
-def _schur_cov(U, V, W, mask, s2):
-    """sigma^2 S^-1 on the free shared parameters, S the Schur complement of the pose blocks."""
+def _schur_parts(U, V, W, mask):
+    """The pose blocks' inverses `V_i^-1`, and on the free shared parameters the Jacobi-scaled
+    Schur complement `Sn = S / d d^T` (`d = sqrt(diag(S))`), `d`, its index and its eigenvalues."""
     free = mask > 0
     i = np.flatnonzero(free)
     ix = (i[:, None], i)  # the free rows and columns (cheaper than np.ix_)
@@ -469,6 +471,33 @@ def _schur_cov(U, V, W, mask, s2):
     d = np.where(d > 0, d, 1.0)
     Sn = Sf / d[:, None] / d[None, :]
     ev = np.linalg.eigvalsh(Sn) if free.any() else np.ones(1)
+    return Vinv, Sn, d, ix, ev
+
+
+def damping_negligible(lam, U, V, mask, parts, factor=0.1) -> bool:
+    """Whether the solver's last damped step (damping `lam`, see `fitting.lm._step`) is at least
+    `1 / (1 + factor)` of the undamped Gauss-Newton step in every direction: the damping that it adds
+    to the diagonal of the Jacobi-scaled Schur complement is below `factor` of that matrix's smallest
+    eigenvalue, and the damping of each view's Jacobi-scaled pose block (`lam`) below `factor` of a
+    lower bound on its smallest eigenvalue, `1 / (p max_j V_jj (V^-1)_jj)` (from
+    `trace(V'^-1) <= p max_j (V'^-1)_jj`).
+
+    The `sigma_tol` bound holds for the damped step; this says whether it holds, within that
+    factor, for the undamped one. It does not in a nearly singular problem, where the damping holds
+    the weak directions back (the ratio is then far above 1). On the benchmark's views the ratio is
+    1.5e-4 to 2.2e-3 at the sigma_tol stop (15 to 1000 views), all from the shared block."""
+    Vinv, Sn, d, ix, ev = parts
+    dU = np.diag(U)[ix[1]]
+    ok_shared = dU.size == 0 or np.max(lam * np.maximum(dU, 1e-12 * np.max(dU)) / d**2) <= (
+        factor * ev[0])
+    dV = np.diagonal(V, axis1=1, axis2=2)
+    mu_low = 1.0 / (V.shape[-1] * np.max(dV * np.diagonal(Vinv, axis1=1, axis2=2), axis=1))
+    return bool(ok_shared and lam <= factor * np.min(mu_low))
+
+
+def _schur_cov(U, V, W, mask, s2, parts=None):
+    """sigma^2 S^-1 on the free shared parameters, S the Schur complement of the pose blocks."""
+    Vinv, Sn, d, ix, ev = _schur_parts(U, V, W, mask) if parts is None else parts
     rcond = ev[0] / ev[-1] if ev[-1] > 0 else 0.0
     cov = np.zeros_like(U)
     if rcond > 0:
@@ -640,7 +669,7 @@ def calibrate_camera(
                                              camera_matrix, dist_coeffs)
     # numpy in, numpy out: structured_lm runs in float64 whatever the caller's setting.
     data = (X, uv, np.full(len(X), float(tie)))
-    solve = lambda a, p, w: lm.structured_lm(
+    solve = lambda a, p, w, sigma_tol=sigma_tol: lm.structured_lm(
         model, a, p, data, w, mask=mask, loss=loss, loss_scale=loss_scale, max_iter=max_iter,
         xtol=xtol, ftol=ftol, gtol=gtol, sigma_tol=sigma_tol)
     sol = solve(a0, poses0, w)
@@ -658,8 +687,16 @@ def calibrate_camera(
             rejected += [(int(i), int(j)) for i, j in zip(*np.nonzero(out))]
             sol = solve(sol.shared, sol.views, w)
         rejected.sort()
+    parts = _schur_parts(sol.U, sol.V, sol.W, mask)
+    if int(sol.stop) == lm.SIGMA_TOL and not damping_negligible(sol.lam, sol.U, sol.V, mask, parts):
+        # The damping held a direction back (a nearly singular problem): the sigma_tol test does not
+        # bound the distance to the minimum there, so the iteration goes on without it.
+        it = int(sol.iterations)
+        sol = solve(sol.shared, sol.views, w, sigma_tol=0.0)
+        sol = _add_iterations(sol, it)
+        parts = _schur_parts(sol.U, sol.V, sol.W, mask)
     return _mono_result(model, tie, names, mask, sol, w, counts, size, distortion,
-                        loss, loss_scale, rejected, K0, method)
+                        loss, loss_scale, rejected, K0, method, parts)
 
 
 def _drho_np(s, loss, c):
@@ -676,8 +713,13 @@ def _drho_np(s, loss, c):
     return np.ones_like(s)
 
 
+def _add_iterations(sol, it):
+    """`sol` with `it` more iterations counted (those of the solve it continued)."""
+    return eqx.tree_at(lambda s: s.iterations, sol, np.asarray(int(sol.iterations) + it))
+
+
 def _mono_result(model, tie, names, mask, sol, w, counts, size, distortion, loss, loss_scale,
-                 rejected, K0, method):
+                 rejected, K0, method, parts=None):
     a = np.asarray(sol.shared)
     poses = np.asarray(sol.views)
     e = np.asarray(sol.residuals)
@@ -693,7 +735,7 @@ def _mono_result(model, tie, names, mask, sol, w, counts, size, distortion, loss
     U, V, W = (np.asarray(x) for x in (sol.U, sol.V, sol.W))
     converged = int(sol.stop) in lm.CONVERGED_CODES
     reason = lm.stop_message(sol.stop)
-    cov, rcond, Vinv = _schur_cov(U, V, W, mask, s2 if np.isfinite(s2) else 0.0)
+    cov, rcond, Vinv = _schur_cov(U, V, W, mask, s2 if np.isfinite(s2) else 0.0, parts)
     if rcond < 1e-14:
         converged = False
         reason = ("not determined: the normal equations are singular (rcond "

@@ -22,12 +22,15 @@ import numpy as np
 from . import lm, zhang
 from .calibrate import (
     CameraModel,
+    _add_iterations,
     _camera_matrix_from,
     _image_size,
     _layout,
     _schur_cov,
+    _schur_parts,
     calibrate_camera,
     check_views,
+    damping_negligible,
     pad_views,
     pose_covariance,
     rotate,
@@ -215,9 +218,16 @@ def stereo_calibrate(
     smodel = StereoModel(model)
     # numpy in, numpy out: structured_lm runs in float64 whatever the caller's setting.
     data = (X, uvl, uvr, np.full(len(X), float(tie)))
-    sol = lm.structured_lm(smodel, a0, poses0, data, w, mask=full_mask, loss=loss,
-                           loss_scale=loss_scale, max_iter=max_iter, xtol=xtol, ftol=ftol, gtol=gtol,
-                           sigma_tol=sigma_tol)
+    solve = lambda a, p, sigma_tol: lm.structured_lm(
+        smodel, a, p, data, w, mask=full_mask, loss=loss, loss_scale=loss_scale, max_iter=max_iter,
+        xtol=xtol, ftol=ftol, gtol=gtol, sigma_tol=sigma_tol)
+    sol = solve(a0, poses0, sigma_tol)
+    parts = _schur_parts(sol.U, sol.V, sol.W, full_mask)
+    if int(sol.stop) == lm.SIGMA_TOL and not damping_negligible(sol.lam, sol.U, sol.V, full_mask,
+                                                                 parts):
+        # As in calibrate_camera: the damping held a direction back, so go on without sigma_tol.
+        sol = _add_iterations(solve(sol.shared, sol.views, 0.0), int(sol.iterations))
+        parts = _schur_parts(sol.U, sol.V, sol.W, full_mask)
     n = model.n
     a = sol.shared
     P = X.shape[1]
@@ -233,7 +243,7 @@ def stereo_calibrate(
     wsq = float(np.sum(np.where(used, _drho_np(sq, loss, loss_scale) * sq, 0.0)))
     dof = 2 * n_used - int(full_mask.sum()) - 6 * len(obj)
     s2 = wsq / dof if dof > 0 else 0.0
-    cov, rcond, Vinv = _schur_cov(sol.U, sol.V, sol.W, full_mask, s2)
+    cov, rcond, Vinv = _schur_cov(sol.U, sol.V, sol.W, full_mask, s2, parts)
     std = np.sqrt(np.clip(np.diag(cov), 0, None))
     converged = int(sol.stop) in lm.CONVERGED_CODES
     reason = lm.stop_message(sol.stop)

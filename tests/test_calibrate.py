@@ -76,11 +76,12 @@ def test_default_stop_is_at_the_minimum(views, loss):
     assert np.max(np.abs(got - want) / std[:9]) < 1e-3
     poses, poses_full = np.c_[res.rvecs, res.tvecs], np.c_[full.rvecs, full.tvecs]
     assert np.max(np.abs(poses - poses_full) / res.std_extrinsics) < 1e-3
-    # sigma_tol's bound on the cost still to gain, (5e-4 sigma)^2 with sigma^2 = SSE / dof, is a bound
-    # of sigma_tol^2 / (2 dof) on the relative rms (twice that here, for the steps after the next).
+    # sigma_tol's bound on the cost still to gain (fitting.lm), ((1 + 0.1) 5e-4 sigma)^2 with
+    # sigma^2 = SSE / dof (0.1: the damping allowed by calibrate.damping_negligible), is a bound of
+    # that over 2 dof on the relative rms.
     n = sum(len(x) for x in img)
     dof = 2 * n - (9 + 6 * len(img))
-    assert 0 <= res.rms - full.rms <= 2 * 5e-4**2 / (2 * dof) * full.rms
+    assert 0 <= res.rms - full.rms <= (1.1 * 5e-4) ** 2 / (2 * dof) * full.rms
     if loss == "l2":
         # The sigma_tol test is what stops it, an iteration before the ftol tests alone would; those
         # stop within 1e-12 of the rms.
@@ -137,6 +138,12 @@ def test_many_views_match_opencv():
     assert res.converged and abs(res.rms - rms) <= 1e-6
     np.testing.assert_allclose(res.camera_matrix, K, atol=1e-3)
     np.testing.assert_allclose(res.dist_coeffs, D.ravel(), atol=1e-6)
+    # The default: within 5e-4 of each sigma of OpenCV's minimum (and the same rms to 1e-6).
+    dflt = calibrate_camera(obj, img, SIZE)
+    assert dflt.converged and abs(dflt.rms - rms) <= 1e-6
+    got = np.r_[dflt.camera_matrix[[0, 1, 0, 1], [0, 1, 2, 2]], dflt.dist_coeffs]
+    want = np.r_[K[[0, 1, 0, 1], [0, 1, 2, 2]], D.ravel()]
+    assert np.max(np.abs(got - want) / dflt.std_intrinsics[:9]) < 5e-4
 
 
 def test_array_inputs_match_lists_and_bad_arrays_are_named(views):

@@ -189,3 +189,32 @@ def test_sigma_tol_stops_within_that_fraction_of_each_sigma():
     sd = np.sqrt(np.diag(np.linalg.inv(A)) * float(full.cost) / (2 * w.sum() - n - nv * p))
     left = np.r_[sol.shared - full.shared, (sol.views - full.views).ravel()] / sd
     assert 0 < np.max(np.abs(left)) < tol
+
+
+def test_calibrate_guard_catches_sigma_tol_stops_held_back_by_the_damping():
+    # In a nearly singular problem the damping holds the weak direction back, and the damped step
+    # that sigma_tol bounds can be far shorter than the distance to the minimum (found in review:
+    # 1e-3 of the cost above it). calibrate_camera and stereo_calibrate then go on without the test:
+    # damping_negligible must say so for every such stop in this series.
+    from fitting.calibrate import _schur_parts, damping_negligible
+
+    rng = np.random.default_rng(3)
+    far = 0
+    for trial in range(26):
+        eps = 10.0 ** -rng.uniform(4, 13)
+        a, b, d = _problem(trial % 5)
+        a = np.r_[a, 0.0]
+        a0 = a + rng.normal(size=4) * [0.3, 0.3, 0.1, 0.3]
+        b0 = b * (1 + rng.normal(size=b.shape) * 0.2)
+        w = np.ones(d.shape[:2])
+        run = lambda a, b, **k: lm.structured_lm(NearlyCollinear(eps), a, b, jnp.asarray(d), w, **k)
+        sol = run(a0, b0, sigma_tol=5e-4)
+        if int(sol.stop) != lm.SIGMA_TOL:
+            continue
+        more = run(sol.shared, sol.views, xtol=0.0, ftol=0.0, gtol=0.0, max_iter=400)
+        if float(sol.cost) - float(more.cost) > 1e-10 * float(more.cost):
+            far += 1
+            mask = np.ones(4)
+            assert not damping_negligible(sol.lam, sol.U, sol.V, mask,
+                                          _schur_parts(sol.U, sol.V, sol.W, mask)), trial
+    assert far >= 3  # the premise: the series has such stops
