@@ -487,12 +487,12 @@ def damping_negligible(lam, U, V, mask, parts, factor=0.1) -> bool:
     the weak directions back (the ratio is then far above 1). On the benchmark's views the ratio is
     1.5e-4 to 2.2e-3 at the sigma_tol stop (15 to 1000 views), all from the shared block."""
     Vinv, Sn, d, ix, ev = parts
-    dU = np.diag(U)[ix[1]]
-    ok_shared = dU.size == 0 or np.max(lam * np.maximum(dU, 1e-12 * np.max(dU)) / d**2) <= (
-        factor * ev[0])
-    dV = np.diagonal(V, axis1=1, axis2=2)
-    mu_low = 1.0 / (V.shape[-1] * np.max(dV * np.diagonal(Vinv, axis1=1, axis2=2), axis=1))
-    return bool(ok_shared and lam <= factor * np.min(mu_low))
+    lam = float(lam)
+    dU = U.diagonal()[ix[1]]
+    if dU.size and lam * float((np.maximum(dU, 1e-12 * dU.max()) / (d * d)).max()) > factor * ev[0]:
+        return False
+    # (few numpy calls: this runs after every calibration that stops on sigma_tol)
+    return lam * V.shape[-1] * float(np.einsum("vii,vii->vi", V, Vinv).max()) <= factor
 
 
 def _schur_cov(U, V, W, mask, s2, parts=None):
