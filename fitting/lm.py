@@ -45,10 +45,8 @@ that is clearly negative (rounding garbage from a nearly singular damped system)
 step is tried, as any other.
 
 A fourth test, `sigma_tol`, is scale-free: it stops when the next step's predicted decrease is at most
-`sigma_tol^2 sigma^2 (1 - r)^2`, with `sigma^2 = cost / dof` the noise estimate (`dof`: the residual
-components with a weight minus the free parameters) and `r^2` the ratio of that prediction to the
-last step's (the rate of linear convergence; with `(1 - r)^2` the steps after the next are bounded
-too, as a geometric series). For a damped step `h` that prediction is at least `h.A h`, and
+`sigma_tol^2 sigma^2`, with `sigma^2 = cost / dof` the noise estimate (`dof`: the residual components
+with a weight minus the free parameters). For a damped step `h` that prediction is at least `h.A h`, and
 `|h_j| <= sqrt(h.A h) sqrt((A^-1)_jj)` for every parameter j, so the step not taken would move no
 parameter (nor any linear combination of them) by more than `sigma_tol` of its standard deviation
 `sigma sqrt((A^-1)_jj)`. This bounds the damped step only. In a nearly singular problem the damping
@@ -60,8 +58,10 @@ go on without it. For a robust loss, `cost / dof` is at least the reported `sigm
 concave: 1.4-2.3x with 10 % outliers at 50 px in the review's runs), so the bound is looser by the
 square root of that ratio.
 
-On the benchmark's synthetic views the distance to the minimum (in sigmas, the largest over all
-parameters) shrinks 8-50x per iteration near the end (15 to 1000 views), and `sigma_tol = 5e-4`
+The steps after the next add to the distance: a fraction `r / (1 - r)` of it if the iteration
+contracts by `r` per step. On the benchmark's synthetic views the distance to the minimum (in sigmas,
+the largest over all parameters) shrinks 8-50x per iteration near the end (15 to 1000 views: `r` at
+most 1/8, so at most 14 % more), and `sigma_tol = 5e-4`
 stops one pass earlier than the `ftol` tests alone at 15, 50 and 1000 views (6 -> 5 iterations at
 15, 5 -> 4 at 50 and 1000, 4 at 200), with every intrinsic parameter within about 1e-4 of its sigma
 of the minimum that the iteration reaches with every test off, and the rms within 1e-12 px of it
@@ -408,7 +408,6 @@ def _lm_impl(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xt
         # (ha, hb, pred): the step from the kept point and its predicted decrease, computed at the
         # end of the previous pass (zero before the first pass, which evaluates the start).
         a, b, cost, N, E, lam, nu, it, stop, first, cost0, ha, hb, pred = st
-        pred_last = pred  # of the step tried in this pass (for the sigma_tol test's rate)
         # One reduction per test: a NaN or an infinity anywhere makes the sum non-finite.
         step_ok = jnp.isfinite(pred + jnp.sum(ha) + jnp.sum(hb))
         a1, b1 = a + ha, b + hb
@@ -434,11 +433,11 @@ def _lm_impl(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xt
         # from a nearly singular system (it must be tried, not trusted), a tiny one is a minimum.
         step_next_ok = jnp.isfinite(pred + jnp.sum(ha) + jnp.sum(hb))
         flat = step_next_ok & (jnp.abs(pred) <= ftol * cost1)
-        # The sigma_tol test (see above): |pred| <= sigma_tol^2 sigma^2 (1 - r)^2 with
-        # sigma^2 = cost / dof and r^2 = pred / pred_last the contraction of the last step.
-        r = jnp.sqrt(jnp.clip(jnp.abs(pred) / jnp.where(pred_last > 0, pred_last, 1.0), 0.0, 1.0))
-        near = ((sigma_tol > 0) & step_next_ok & (dof > 0) & (pred_last > 0)
-                & (jnp.abs(pred) * dof <= sigma_tol**2 * cost1 * (1.0 - r) ** 2))
+        # The sigma_tol test (see above): |pred| <= sigma_tol^2 sigma^2 with sigma^2 = cost / dof.
+        # (A factor (1 - r)^2 for the steps after the next, r^2 = pred / the last step's, made the
+        # loop body 3 % slower at 15 views: more small kernels. Not kept; see above.)
+        near = ((sigma_tol > 0) & step_next_ok & (dof > 0)
+                & (jnp.abs(pred) * dof <= sigma_tol**2 * cost1))
         stop_accepted = jnp.select(
             [cost1 == 0, small, near, (cost - cost1 <= ftol * cost) | flat, gs <= gtol],
             [ZERO_COST, XTOL, SIGMA_TOL, FTOL, GTOL], RUNNING)

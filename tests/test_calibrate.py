@@ -76,12 +76,14 @@ def test_default_stop_is_at_the_minimum(views, loss):
     assert np.max(np.abs(got - want) / std[:9]) < 1e-3
     poses, poses_full = np.c_[res.rvecs, res.tvecs], np.c_[full.rvecs, full.tvecs]
     assert np.max(np.abs(poses - poses_full) / res.std_extrinsics) < 1e-3
-    # sigma_tol's bound on the cost still to gain (fitting.lm), ((1 + 0.1) 5e-4 sigma)^2 with
-    # sigma^2 = SSE / dof (0.1: the damping allowed by calibrate.damping_negligible), is a bound of
-    # that over 2 dof on the relative rms.
+    # sigma_tol bounds the next step's decrease of the cost by (5e-4 sigma)^2, sigma^2 = SSE / dof
+    # (fitting.lm); (1 + 0.1)^2 that for the undamped step (calibrate.damping_negligible), and
+    # 1 / (1 - r^2) that for all the steps left at a contraction r <= 1/8 per step. Over 2 dof, a
+    # bound on the relative rms.
     n = sum(len(x) for x in img)
     dof = 2 * n - (9 + 6 * len(img))
-    assert 0 <= res.rms - full.rms <= (1.1 * 5e-4) ** 2 / (2 * dof) * full.rms
+    bound = (1.1 * 5e-4) ** 2 / (1 - 1 / 64) / (2 * dof)
+    assert 0 <= res.rms - full.rms <= bound * full.rms
     if loss == "l2":
         # The sigma_tol test is what stops it, an iteration before the ftol tests alone would; those
         # stop within 1e-12 of the rms.
