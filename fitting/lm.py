@@ -61,11 +61,11 @@ square root of that ratio.
 The steps after the next add to the distance: a fraction `r / (1 - r)` of it if the iteration
 contracts by `r` per step. On the benchmark's synthetic views the distance to the minimum (in sigmas,
 the largest over all parameters) shrinks 8-50x per iteration near the end (15 to 1000 views: `r` at
-most 1/8, so at most 14 % more), and `sigma_tol = 5e-4`
-stops one pass earlier than the `ftol` tests alone at 15, 50 and 1000 views (6 -> 5 iterations at
-15, 5 -> 4 at 50 and 1000, 4 at 200), with every intrinsic parameter within about 1e-4 of its sigma
-of the minimum that the iteration reaches with every test off, and the rms within 1e-12 px of it
-(up to 1e-10 px with 3-4 views, in the review's runs).
+most 1/8, so at most 14 % more). There `sigma_tol = 5e-4` stops one pass earlier than the `ftol`
+tests alone at 15, 50 and 1000 views (6 -> 5 iterations at 15, 5 -> 4 at 50 and 1000, 4 at 200),
+with every intrinsic parameter within about 1e-4 of its sigma of the minimum that the iteration
+reaches with every test off, and the rms within 1e-12 px of it (up to 1e-10 px with 3-4 views, in
+the review's runs).
 
 Robust losses act on each point's squared residual norm `s` (a point is one 2-vector): the cost is
 `sum w * rho(s)` and each iteration solves the reweighted normal equations with weights `rho'(s)`
