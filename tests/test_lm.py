@@ -145,16 +145,22 @@ class NearlyCollinear:
         return jnp.stack([cx + r * jnp.cos(t + b[1]), a[1] + r * jnp.sin(t + b[1])], -1) - d[:, 1:]
 
 
-def test_nearly_singular_problem_does_not_stop_on_a_garbage_prediction():
-    # Found in review: the next step's predicted decrease came out negative (-5e-4 of the cost,
-    # rounding garbage at lambda ~ 1e-16) and the solver reported convergence 1e-3 above the minimum.
+def _nearly_singular_series(count=26):
+    """A series of random nearly singular problems: `(eps, a0, b0, d)` per trial."""
     rng = np.random.default_rng(3)
-    for trial in range(26):  # the 26th of a series of random nearly singular problems: it exposed it
+    for trial in range(count):
         eps = 10.0 ** -rng.uniform(4, 13)
         a, b, d = _problem(trial % 5)
         a = np.r_[a, 0.0]
         a0 = a + rng.normal(size=4) * [0.3, 0.3, 0.1, 0.3]
         b0 = b * (1 + rng.normal(size=b.shape) * 0.2)
+        yield eps, a0, b0, d
+
+
+def test_nearly_singular_problem_does_not_stop_on_a_garbage_prediction():
+    # Found in review: the next step's predicted decrease came out negative (-5e-4 of the cost,
+    # rounding garbage at lambda ~ 1e-16) and the solver reported convergence 1e-3 above the minimum.
+    *_, (eps, a0, b0, d) = _nearly_singular_series()  # the 26th of the series: it exposed it
     w = np.ones(d.shape[:2])
     run = lambda a, b, **k: lm.structured_lm(NearlyCollinear(eps), a, b, jnp.asarray(d), w, **k)
     sol = run(a0, b0)
@@ -198,14 +204,8 @@ def test_calibrate_guard_catches_sigma_tol_stops_held_back_by_the_damping():
     # damping_negligible must say so for every such stop in this series.
     from fitting.calibrate import _schur_parts, damping_negligible
 
-    rng = np.random.default_rng(3)
     far = 0
-    for trial in range(26):
-        eps = 10.0 ** -rng.uniform(4, 13)
-        a, b, d = _problem(trial % 5)
-        a = np.r_[a, 0.0]
-        a0 = a + rng.normal(size=4) * [0.3, 0.3, 0.1, 0.3]
-        b0 = b * (1 + rng.normal(size=b.shape) * 0.2)
+    for trial, (eps, a0, b0, d) in enumerate(_nearly_singular_series()):
         w = np.ones(d.shape[:2])
         run = lambda a, b, **k: lm.structured_lm(NearlyCollinear(eps), a, b, jnp.asarray(d), w, **k)
         sol = run(a0, b0, sigma_tol=5e-4)
