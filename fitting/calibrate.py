@@ -669,7 +669,7 @@ def calibrate_camera(
                                              camera_matrix, dist_coeffs)
     # numpy in, numpy out: structured_lm runs in float64 whatever the caller's setting.
     data = (X, uv, np.full(len(X), float(tie)))
-    solve = lambda a, p, w, sigma_tol=sigma_tol: lm.structured_lm(
+    solve = lambda a, p, w, sigma_tol=sigma_tol, max_iter=max_iter: lm.structured_lm(
         model, a, p, data, w, mask=mask, loss=loss, loss_scale=loss_scale, max_iter=max_iter,
         xtol=xtol, ftol=ftol, gtol=gtol, sigma_tol=sigma_tol)
     sol = solve(a0, poses0, w)
@@ -690,10 +690,11 @@ def calibrate_camera(
     parts = _schur_parts(sol.U, sol.V, sol.W, mask)
     if int(sol.stop) == lm.SIGMA_TOL and not damping_negligible(sol.lam, sol.U, sol.V, mask, parts):
         # The damping held a direction back (a nearly singular problem): the sigma_tol test does not
-        # bound the distance to the minimum there, so the iteration goes on without it.
+        # bound the distance to the minimum there, so the iteration goes on without it (within
+        # max_iter iterations in all).
         it = int(sol.iterations)
-        sol = solve(sol.shared, sol.views, w, sigma_tol=0.0)
-        sol = _add_iterations(sol, it)
+        sol = _add_iterations(solve(sol.shared, sol.views, w, sigma_tol=0.0,
+                                    max_iter=max(max_iter - it, 0)), it)
         parts = _schur_parts(sol.U, sol.V, sol.W, mask)
     return _mono_result(model, tie, names, mask, sol, w, counts, size, distortion,
                         loss, loss_scale, rejected, K0, method, parts)

@@ -218,7 +218,7 @@ def stereo_calibrate(
     smodel = StereoModel(model)
     # numpy in, numpy out: structured_lm runs in float64 whatever the caller's setting.
     data = (X, uvl, uvr, np.full(len(X), float(tie)))
-    solve = lambda a, p, sigma_tol: lm.structured_lm(
+    solve = lambda a, p, sigma_tol, max_iter=max_iter: lm.structured_lm(
         smodel, a, p, data, w, mask=full_mask, loss=loss, loss_scale=loss_scale, max_iter=max_iter,
         xtol=xtol, ftol=ftol, gtol=gtol, sigma_tol=sigma_tol)
     sol = solve(a0, poses0, sigma_tol)
@@ -226,7 +226,8 @@ def stereo_calibrate(
     if int(sol.stop) == lm.SIGMA_TOL and not damping_negligible(sol.lam, sol.U, sol.V, full_mask,
                                                                  parts):
         # As in calibrate_camera: the damping held a direction back, so go on without sigma_tol.
-        sol = _add_iterations(solve(sol.shared, sol.views, 0.0), int(sol.iterations))
+        it = int(sol.iterations)
+        sol = _add_iterations(solve(sol.shared, sol.views, 0.0, max(max_iter - it, 0)), it)
         parts = _schur_parts(sol.U, sol.V, sol.W, full_mask)
     n = model.n
     a = sol.shared

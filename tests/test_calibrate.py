@@ -17,7 +17,7 @@ from calib_helpers import (
     zhang_data,
 )
 
-from fitting import lm
+from fitting import calibrate, lm
 from fitting.calibrate import calibrate_camera
 from fitting.zhang import (
     DegenerateViewsError,
@@ -91,6 +91,21 @@ def test_default_stop_is_at_the_minimum(views, loss):
         old = calibrate_camera(obj, img, SIZE, loss=loss, sigma_tol=0.0)
         assert old.converged and old.iterations > res.iterations, (old.reason, old.iterations)
         assert abs(old.rms - full.rms) <= 1e-12 * full.rms
+
+
+def test_sigma_tol_stop_held_back_by_the_damping_goes_on_without_it(views, monkeypatch):
+    # When damping_negligible says no (a nearly singular problem, test_lm's series), calibrate_camera
+    # continues from where sigma_tol stopped it, with the ftol tests, within max_iter in all.
+    obj, img = views
+    res = calibrate_camera(obj, img, SIZE)
+    old = calibrate_camera(obj, img, SIZE, sigma_tol=0.0)
+    monkeypatch.setattr(calibrate, "damping_negligible", lambda *a, **k: False)
+    cont = calibrate_camera(obj, img, SIZE)
+    assert res.reason == lm.stop_message(lm.SIGMA_TOL)
+    assert cont.converged and cont.reason == old.reason and cont.iterations > res.iterations
+    assert abs(cont.rms - old.rms) <= 1e-12 * old.rms
+    capped = calibrate_camera(obj, img, SIZE, max_iter=res.iterations)
+    assert not capped.converged and capped.iterations == res.iterations, capped.reason
 
 
 @pytest.mark.parametrize("fix,flags", [
