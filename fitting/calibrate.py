@@ -474,7 +474,7 @@ def _schur_parts(U, V, W, mask):
     return Vinv, Sn, d, ix, ev
 
 
-def damping_negligible(lam, U, V, mask, parts, factor=0.1) -> bool:
+def damping_negligible(lam, U, V, parts, factor=0.1) -> bool:
     """Whether the solver's last damped step (damping `lam`, see `fitting.lm._step`) is at least
     `1 / (1 + factor)` of the undamped Gauss-Newton step in every direction: the damping that it adds
     to the diagonal of the Jacobi-scaled Schur complement is below `factor` of that matrix's smallest
@@ -687,15 +687,7 @@ def calibrate_camera(
             rejected += [(int(i), int(j)) for i, j in zip(*np.nonzero(out))]
             sol = solve(sol.shared, sol.views, w)
         rejected.sort()
-    parts = _schur_parts(sol.U, sol.V, sol.W, mask)
-    if int(sol.stop) == lm.SIGMA_TOL and not damping_negligible(sol.lam, sol.U, sol.V, mask, parts):
-        # The damping held a direction back (a nearly singular problem): the sigma_tol test does not
-        # bound the distance to the minimum there, so the iteration goes on without it (within
-        # max_iter iterations in all).
-        it = int(sol.iterations)
-        sol = _add_iterations(solve(sol.shared, sol.views, w, sigma_tol=0.0,
-                                    max_iter=max(max_iter - it, 0)), it)
-        parts = _schur_parts(sol.U, sol.V, sol.W, mask)
+    sol, parts = settle_sigma_tol(lambda a, p, s, m: solve(a, p, w, s, m), sol, mask, max_iter)
     return _mono_result(model, tie, names, mask, sol, w, counts, size, distortion,
                         loss, loss_scale, rejected, K0, method, parts)
 
@@ -714,9 +706,18 @@ def _drho_np(s, loss, c):
     return np.ones_like(s)
 
 
-def _add_iterations(sol, it):
-    """`sol` with `it` more iterations counted (those of the solve it continued)."""
-    return eqx.tree_at(lambda s: s.iterations, sol, np.asarray(int(sol.iterations) + it))
+def settle_sigma_tol(solve, sol, mask, max_iter):
+    """`sol` and its `_schur_parts`; continued without the sigma_tol test when that test stopped it
+    but the last step's damping held a direction back (`damping_negligible`: a nearly singular
+    problem, where the test does not bound the distance to the minimum), within `max_iter`
+    iterations in all. `solve(shared, views, sigma_tol, max_iter)` runs the solver."""
+    parts = _schur_parts(sol.U, sol.V, sol.W, mask)
+    if int(sol.stop) == lm.SIGMA_TOL and not damping_negligible(sol.lam, sol.U, sol.V, parts):
+        it = int(sol.iterations)
+        more = solve(sol.shared, sol.views, 0.0, max(max_iter - it, 0))
+        sol = eqx.tree_at(lambda s: s.iterations, more, np.asarray(int(more.iterations) + it))
+        parts = _schur_parts(sol.U, sol.V, sol.W, mask)
+    return sol, parts
 
 
 def _mono_result(model, tie, names, mask, sol, w, counts, size, distortion, loss, loss_scale,

@@ -22,18 +22,16 @@ import numpy as np
 from . import lm, zhang
 from .calibrate import (
     CameraModel,
-    _add_iterations,
     _camera_matrix_from,
     _image_size,
     _layout,
     _schur_cov,
-    _schur_parts,
     calibrate_camera,
     check_views,
-    damping_negligible,
     pad_views,
     pose_covariance,
     rotate,
+    settle_sigma_tol,
     std_opencv_order,
     view_counts,
 )
@@ -221,14 +219,7 @@ def stereo_calibrate(
     solve = lambda a, p, sigma_tol, max_iter=max_iter: lm.structured_lm(
         smodel, a, p, data, w, mask=full_mask, loss=loss, loss_scale=loss_scale, max_iter=max_iter,
         xtol=xtol, ftol=ftol, gtol=gtol, sigma_tol=sigma_tol)
-    sol = solve(a0, poses0, sigma_tol)
-    parts = _schur_parts(sol.U, sol.V, sol.W, full_mask)
-    if int(sol.stop) == lm.SIGMA_TOL and not damping_negligible(sol.lam, sol.U, sol.V, full_mask,
-                                                                 parts):
-        # As in calibrate_camera: the damping held a direction back, so go on without sigma_tol.
-        it = int(sol.iterations)
-        sol = _add_iterations(solve(sol.shared, sol.views, 0.0, max(max_iter - it, 0)), it)
-        parts = _schur_parts(sol.U, sol.V, sol.W, full_mask)
+    sol, parts = settle_sigma_tol(solve, solve(a0, poses0, sigma_tol), full_mask, max_iter)
     n = model.n
     a = sol.shared
     P = X.shape[1]

@@ -215,6 +215,6 @@ def test_calibrate_guard_catches_sigma_tol_stops_held_back_by_the_damping():
         if float(sol.cost) - float(more.cost) > 1e-10 * float(more.cost):
             far += 1
             mask = np.ones(4)
-            assert not damping_negligible(sol.lam, sol.U, sol.V, mask,
+            assert not damping_negligible(sol.lam, sol.U, sol.V,
                                           _schur_parts(sol.U, sol.V, sol.W, mask)), trial
     assert far >= 3  # the premise: the series has such stops
