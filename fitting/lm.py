@@ -78,6 +78,7 @@ columns of the normal equations are replaced by the identity), so one compiled p
 from __future__ import annotations
 
 import functools
+import math
 import re
 import threading
 from collections.abc import Callable
@@ -462,8 +463,61 @@ def _lm_impl(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xt
                       lam=lam, U=U, V=V, W=W, g_shared=ga, g_views=gb, residuals=E)
 
 
+def _unpack(shapes, flat):
+    """The arrays of `shapes` laid end to end in the vector `flat` (numpy or jax)."""
+    out, i = [], 0
+    for shape in shapes:
+        size = math.prod(shape)
+        out.append(flat[i:i + size].reshape(shape))
+        i += size
+    return out
+
+
+def _pack_args(shared0, views0, data, weights, mask, scale, max_iter, xtol, ftol, gtol, lam0,
+               sigma_tol, n_used):
+    """The solver's arguments as one float64 vector and its static layout `(treedef, shapes)`.
+
+    One argument instead of fifteen: each argument of a compiled call costs its own transfer and
+    checks, 0.18 ms of a 0.2 ms dispatch for these fifteen (hot, at 15 views) against 0.02 ms for
+    one vector (with its concatenation here)."""
+    leaves, treedef = jax.tree.flatten((shared0, views0, data, weights, mask, scale, max_iter, xtol,
+                                        ftol, gtol, lam0, sigma_tol, n_used))
+    leaves = [np.asarray(x, np.float64) for x in leaves]
+    flat = np.concatenate([x.reshape(-1) for x in leaves])
+    return (treedef, tuple(x.shape for x in leaves)), flat
+
+
+def _lm_packed(fn, loss, layout, flat):
+    """`_lm_impl` on `_pack_args`' vector; the solution as one float64 vector (in `LMSolution`'s field
+    order, without the residuals) and the residuals, so that it comes back in two transfers."""
+    treedef, shapes = layout
+    (shared0, views0, data, weights, mask, scale, max_iter, xtol, ftol, gtol, lam0, sigma_tol,
+     n_used) = jax.tree.unflatten(treedef, _unpack(shapes, flat))
+    sol = _lm_impl(fn, loss, shared0, views0, data, weights, mask, scale,
+                   max_iter.astype(jnp.int32), xtol, ftol, gtol, lam0, sigma_tol, n_used)
+    fields = [getattr(sol, name) for name in _SOLUTION_FIELDS]
+    return jnp.concatenate([jnp.ravel(x).astype(flat.dtype) for x in fields]), sol.residuals
+
+
+_SOLUTION_FIELDS = ("shared", "views", "cost", "initial_cost", "iterations", "stop", "lam", "U", "V",
+                    "W", "g_shared", "g_views")
+
+
+# LMSolution's pytree structure (its fields in order), to rebuild it from leaves: its `__init__` costs
+# 0.2 ms, ten times the rest of `_solution`.
+_SOLUTION_DEF = jax.tree.structure(LMSolution(*range(len(_SOLUTION_FIELDS) + 1)))
+
+
+def _solution(flat, residuals, n, nv, p) -> LMSolution:
+    """`_lm_packed`'s outputs as an `LMSolution` of numpy arrays."""
+    shapes = ((n,), (nv, p), (), (), (), (), (), (n, n), (nv, p, p), (nv, n, p), (n,), (nv, p))
+    leaves = _unpack(shapes, np.asarray(flat))
+    leaves[4], leaves[5] = np.asarray(int(leaves[4])), np.asarray(int(leaves[5]))  # iterations, stop
+    return jax.tree.unflatten(_SOLUTION_DEF, [*leaves, np.asarray(residuals)])
+
+
 def _build(options: dict):
-    return jax.jit(_lm_impl, static_argnames=_STATIC, compiler_options=options)
+    return jax.jit(_lm_packed, static_argnames=_STATIC + ("layout",), compiler_options=options)
 
 
 _lm_options = _options()  # those `_lm` compiles with
@@ -538,14 +592,12 @@ def structured_lm(
     n_used = float(np.count_nonzero(np.asarray(weights) > 0))
     if mask is None:
         mask = np.ones_like(shared0)
-    f64 = lambda x: x.astype(jnp.float64) if isinstance(x, jax.Array) else np.asarray(x, np.float64)
+    views0 = np.asarray(views0, np.float64)
+    layout, flat = _pack_args(shared0, views0, data, weights, mask, loss_scale, max_iter, xtol, ftol,
+                              gtol, lam0, sigma_tol, n_used)
     with jax.enable_x64(True):  # the solver works in float64 whatever the caller's setting
-        # numpy arguments go to the compiled solver as they are: its own transfer is cheaper than a
-        # jnp.asarray per argument (0.6 ms of a 5 ms calibration at 15 views).
-        sol = _solve(fn, loss, shared0, f64(views0), jax.tree.map(f64, data), f64(weights),
-                     f64(mask), float(loss_scale), int(max_iter), float(xtol), float(ftol),
-                     float(gtol), float(lam0), float(sigma_tol), n_used)
-        return jax.tree.map(np.asarray, sol)
+        out, residuals = _solve(fn, loss, layout, flat)
+        return _solution(out, residuals, shared0.shape[0], *views0.shape)
 
 
 def stop_message(stop) -> str:

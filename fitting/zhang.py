@@ -110,11 +110,12 @@ def _normalise(pts, w):
     """Hartley's normalisation of `(2, V, P, 2)` point sets (target, image) with `(V, P)` 0/1 weights:
     the normalised points, the centroids `c (2, V, 2)`, the scales `s (2, V)` (mean distance to the
     centroid to sqrt(2)) and the scatter matrices `(2, V, 2, 2)` about the centroids."""
-    n = np.sum(w, axis=-1)
-    c = np.einsum("vp,svpd->svd", w, pts) / n[:, None]
+    # (Weighted sums as products with the weights: `einsum` costs 10x more on arrays this small.)
+    wn = (w / np.sum(w, axis=-1, keepdims=True))[:, None, :]  # (V, 1, P)
+    c = (wn @ pts)[:, :, 0]  # (2, V, 2)
     q = pts - c[:, :, None]
     scatter = np.swapaxes(q * w[:, :, None], -1, -2) @ q
-    d = np.einsum("vp,svp->sv", w, np.sqrt(q[..., 0] ** 2 + q[..., 1] ** 2)) / n  # (sum(-1): 6x slower)
+    d = (wn @ np.hypot(q[..., 0], q[..., 1])[..., None])[..., 0, 0]  # (2, V)
     s = np.sqrt(2.0) / np.where(d > 0, d, 1.0)
     return q * s[..., None, None], c, s, scatter
 
@@ -128,7 +129,10 @@ def _collinearity(scatter):
 
 
 def _check_collinear(scatter):
-    for name, spread in zip(("target", "image"), _collinearity(scatter)):
+    spreads = _collinearity(scatter)
+    if (spreads >= 1e-10).all():
+        return
+    for name, spread in zip(("target", "image"), spreads):
         bad = np.flatnonzero(~(spread >= 1e-10))
         if bad.size:
             raise DegenerateViewsError(
@@ -175,11 +179,13 @@ def _dlt(a, c, s, w):
     M[:, 3:6, 6:] = M[:, 6:, 3:6] = -S[:, 2]
     M[:, 6:, 6:] = S[:, 3]
     try:
-        h = np.ones((V, 9, 1))
-        h[:, :8] = np.linalg.solve(M[:, :8, :8], -M[:, :8, 8:])
-        for _ in range(2):
-            h = np.linalg.solve(M, h)
-            h /= np.linalg.norm(h, axis=1, keepdims=True)
+        # The solution with h9 = 1 solves M h = mu e9 (its first eight equations, for some mu), so it
+        # is the last column of M^-1; then two steps of inverse iteration, by products with M^-1
+        # (one inversion instead of three solves: numpy's per-call cost dominates at this size).
+        # (No rescaling between the steps: each multiplies h by at most 1 / eigmin(M), and h stays
+        # far from overflow.)
+        Mi = np.linalg.inv(M)
+        h = Mi @ (Mi @ Mi[:, :, 8:])
     except np.linalg.LinAlgError:  # exactly singular (rare once the views are checked)
         h = np.linalg.eigh(M)[1][..., :, :1]
     H = _similarity(c[1], s[1], inverse=True) @ h.reshape(V, 3, 3) @ _similarity(c[0], s[0])
@@ -204,7 +210,7 @@ def board_tilt_ratio(H: np.ndarray, plane_xy: np.ndarray, weights: np.ndarray | 
     It is 0 for a board parallel to the image plane (whatever K is) and about `tan(tilt) * size / Z`
     otherwise. When it is ~0 for every view, the focal length is not determined.
     """
-    z = np.einsum("vk,vpk->vp", H[:, 2, :2], plane_xy) + H[:, 2, 2:]
+    z = (plane_xy @ H[:, 2, :2, None])[..., 0] + H[:, 2, 2:]
     if weights is None:
         return (z.max(1) - z.min(1)) / np.abs(z.mean(1))
     ok = weights > 0
@@ -217,6 +223,8 @@ def board_tilt_ratio(H: np.ndarray, plane_xy: np.ndarray, weights: np.ndarray | 
 
 _UPPER = (np.array([0, 0, 1, 0, 1, 2]), np.array([0, 1, 1, 2, 2, 2]))
 _HALF_DIAGONAL = np.array([0.5, 1.0, 0.5, 1.0, 1.0, 0.5])
+_EYE6 = np.eye(6)
+_ZERO_SKEW = _EYE6[:, [0, 2, 3, 4, 5]]  # b = P z with B12 = 0
 
 
 def _conic_rows(Hn):
@@ -281,21 +289,18 @@ def intrinsics_from_homographies(
     Hn = Hn / np.sqrt(np.sum(Hn * Hn, axis=(1, 2)))[:, None, None]
     A = _conic_rows(Hn)
     # b = [B11, B12, B22, B13, B23, B33] = P z
-    e = np.eye(6)
+    e = _EYE6
     if principal_point is not None:
         u0, v0 = s * (principal_point[0] - ox), s * (principal_point[1] - oy)
         if aspect_ratio is not None:
             r2 = aspect_ratio**2
-            cols = [e[0] + e[2] / r2 - u0 * e[3] - v0 / r2 * e[4], e[5]]
+            P = np.stack([e[0] + e[2] / r2 - u0 * e[3] - v0 / r2 * e[4], e[5]], axis=1)
         else:
-            cols = [e[0] - u0 * e[3], e[2] - v0 * e[4], e[5]]
+            P = np.stack([e[0] - u0 * e[3], e[2] - v0 * e[4], e[5]], axis=1)
     elif aspect_ratio is not None:
-        cols = [e[0] + e[2] / aspect_ratio**2, e[3], e[4], e[5]]
-    elif skew:
-        cols = list(e)
+        P = np.stack([e[0] + e[2] / aspect_ratio**2, e[3], e[4], e[5]], axis=1)
     else:
-        cols = [e[0], e[2], e[3], e[4], e[5]]
-    P = np.stack(cols, axis=1)
+        P = e if skew else _ZERO_SKEW
     _, sv, Vt = np.linalg.svd(A @ P, full_matrices=False)
     if len(sv) >= k and sv[k - 2] < CONIC_SV_MIN * sv[0]:
         raise DegenerateViewsError(
@@ -323,32 +328,53 @@ def intrinsics_from_homographies(
     return np.array([[alpha / s, gamma / s, u0 / s + ox], [0, beta / s, v0 / s + oy], [0, 0, 1.0]])
 
 
+# Bar-Itzhack's symmetric 4 x 4 matrix of a 3 x 3 matrix B, as a linear map of B's entries
+# (`N.flat = B.flat @ _QUATERNION_MAP`): its eigenvector of the largest eigenvalue is the quaternion
+# (w, x, y, z) of the rotation nearest to B in the Frobenius norm (I. Y. Bar-Itzhack, "New method for
+# extracting the quaternion from a rotation matrix", J. Guidance 23(6), 2000).
+_QUATERNION_MAP = np.zeros((9, 16))
+for _i, _terms in enumerate([
+        "+00 +11 +22", "+21 -12", "+02 -20", "+10 -01",
+        "+21 -12", "+00 -11 -22", "+01 +10", "+02 +20",
+        "+02 -20", "+01 +10", "-00 +11 -22", "+12 +21",
+        "+10 -01", "+02 +20", "+12 +21", "-00 -11 +22"]):
+    for _t in _terms.split():
+        _QUATERNION_MAP[3 * int(_t[1]) + int(_t[2]), _i] = 1.0 if _t[0] == "+" else -1.0
+
+
+def nearest_rotation_vectors(B: np.ndarray) -> np.ndarray:
+    """Rotation vectors `(V, 3)` of the rotations nearest (Frobenius norm) to `(V, 3, 3)` matrices, the
+    projection onto SO(3) that an SVD gives (`U diag(1, 1, det(U V^T)) V^T`), here by Bar-Itzhack's
+    quaternion: one batched 4 x 4 `eigh` and no conversion from a matrix (an angle in [0, pi])."""
+    N = (B.reshape(len(B), 9) @ _QUATERNION_MAP).reshape(-1, 4, 4)
+    q = np.linalg.eigh(N)[1][:, :, 3]  # (w, x, y, z) up to sign
+    q = q * np.where(q[:, :1] < 0, -1.0, 1.0)
+    v = q[:, 1:]
+    nv = np.sqrt(np.sum(v * v, axis=1, keepdims=True))
+    return v * (2.0 * np.arctan2(nv, q[:, :1]) / np.where(nv > 0, nv, 1.0))
+
+
 def poses_from_homographies(K, H, plane_T=None) -> np.ndarray:
     """`(V, 6)` poses `[rvec, tvec]` from `H ~ K [r1 r2 t]`, rotations projected onto SO(3).
 
     With `plane_T` (`(V, 4, 4)`, from `plane_frames`), the poses are of the object frame rather than
     the plane's.
     """
-    # K^-1 written out (cheaper than a LAPACK solve): the cross products of K's rows, r1 x r2,
-    # r2 x r0 and r0 x r1, are the columns of its adjugate.
-    K = np.asarray(K, float)
-    C = np.cross(K[[1, 2, 0]], K[[2, 0, 1]])
-    M = (C.T / (K[0] @ C[0])) @ H
-    n = np.linalg.norm(M[:, :, :2], axis=1)
+    M = np.linalg.inv(np.asarray(K, float)) @ H
+    n = np.sqrt(np.sum(M[:, :, :2] ** 2, axis=1))
     lam = 2.0 / (n[:, 0] + n[:, 1])
     lam = np.where(M[:, 2, 2] < 0, -lam, lam)  # the board must lie in front of the camera
     R = M * lam[:, None, None]
     t = R[:, :, 2].copy()
-    R[:, :, 2] = np.cross(R[:, :, 0], R[:, :, 1])
-    U, _, Vt = np.linalg.svd(R)
-    U[:, :, 2] *= np.linalg.det(U @ Vt)[:, None]
-    R = U @ Vt
+    R[:, :, 2] = R[:, [1, 2, 0], 0] * R[:, [2, 0, 1], 1] - R[:, [2, 0, 1], 0] * R[:, [1, 2, 0], 1]
+    rvecs = nearest_rotation_vectors(R)
     if plane_T is not None:
         # X_cam = R (Rp^T (X_obj - tp)) + t
         Tp = np.asarray(plane_T)
-        R = R @ np.swapaxes(Tp[:, :3, :3], -1, -2)
+        R = rotation_np(rvecs) @ np.swapaxes(Tp[:, :3, :3], -1, -2)
         t = t - np.einsum("vij,vj->vi", R, Tp[:, :3, 3])
-    return np.concatenate([rodrigues_np(R), t], axis=1)
+        rvecs = rodrigues_np(R)
+    return np.concatenate([rvecs, t], axis=1)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -417,10 +443,9 @@ def initial_guess(mode: str, plane_xy, image_points, weights, image_size, *, K=N
 def rodrigues_np(R: np.ndarray) -> np.ndarray:
     """Rotation vectors of `(..., 3, 3)` rotation matrices (numpy; angle in [0, pi])."""
     R = np.asarray(R, float)
-    c = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
+    c = np.clip((R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1) / 2, -1.0, 1.0)
     th = np.arccos(c)
-    w = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
-                  R[..., 1, 0] - R[..., 0, 1]], axis=-1)
+    w = R[..., [2, 0, 1], [1, 2, 0]] - R[..., [1, 2, 0], [2, 0, 1]]
     s = np.sin(th)
     out = np.where((th < 1e-8)[..., None], w / 2,
                    w * (th / (2 * np.where(s > 1e-12, s, 1.0)))[..., None])

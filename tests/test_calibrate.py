@@ -16,6 +16,8 @@ from calib_helpers import (
     synthetic_views,
     zhang_data,
 )
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from fitting import calibrate, lm
 from fitting.calibrate import calibrate_camera
@@ -23,7 +25,9 @@ from fitting.zhang import (
     DegenerateViewsError,
     dlt_homographies,
     intrinsics_from_homographies,
+    nearest_rotation_vectors,
     poses_from_homographies,
+    rotation_np,
 )
 
 N_VIEWS = 13  # the Bouguet shape: every synthetic test reuses the solver compiled for it
@@ -244,6 +248,27 @@ def test_homographies_match_diffcam_and_zhang_recovers_truth():
     for (r, t), p in zip(synthetic_poses(5, seed=3, D=np.zeros(5)), poses, strict=True):
         np.testing.assert_allclose(p[:3], r, atol=1e-4)
         np.testing.assert_allclose(p[3:], t, rtol=1e-4)
+
+
+@given(st.integers(0, 2**32 - 1), st.floats(0.0, np.pi), st.floats(0.0, 0.3))
+@settings(max_examples=60, deadline=None)
+def test_nearest_rotation_is_the_svd_projection(seed, angle, noise):
+    # Bar-Itzhack's quaternion (poses_from_homographies) against the SVD projection onto SO(3) with
+    # the determinant fixed, then Rodrigues: the same rotation, at any angle (0 and pi included) and
+    # for matrices some way off a rotation.
+    rng = np.random.default_rng(seed)
+    axis = rng.normal(size=(4, 3))
+    r = axis / np.linalg.norm(axis, axis=1, keepdims=True) * np.array([angle, 0.0, np.pi, 1e-9])[:, None]
+    B = rotation_np(r) + noise * rng.normal(size=(4, 3, 3))
+    U, _, Vt = np.linalg.svd(B)
+    U[:, :, 2] *= np.linalg.det(U @ Vt)[:, None]
+    got = nearest_rotation_vectors(B)
+    np.testing.assert_allclose(rotation_np(got), U @ Vt, atol=1e-12)
+    assert np.all(np.linalg.norm(got, axis=1) <= np.pi + 1e-12)
+    # Away from pi (where r and -r are the same rotation) an exact rotation gives its own vector.
+    if noise == 0.0:
+        rows = [0, 1, 3] if angle < 3.1 else [1, 3]
+        np.testing.assert_allclose(got[rows], r[rows], atol=1e-12)
 
 
 def test_initialisation_paths(views):
