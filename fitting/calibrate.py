@@ -250,6 +250,24 @@ def parameter_names(distortion: str) -> tuple[str, ...]:
 
 
 def _layout(distortion: str, fix, free):
+    """The model, its parameter names, the 0/1 mask of the free ones, the fixed names and whether
+    the aspect ratio is tied (cached: every calibration asks, with few distinct settings)."""
+    fix = (fix,) if isinstance(fix, str) else fix
+    free = (free,) if isinstance(free, str) else free
+    try:
+        model, names, mask, fixed, tie = _layout_cached(distortion, tuple(fix), tuple(free))
+    except TypeError:  # unhashable names: the checks name them
+        model, names, mask, fixed, tie = _layout_checked(distortion, fix, free)
+    return model, names, mask.copy(), fixed, tie
+
+
+@functools.lru_cache(maxsize=64)
+def _layout_cached(distortion, fix, free):
+    model, names, mask, fixed, tie = _layout_checked(distortion, fix, free)
+    return model, names, mask, frozenset(fixed), tie
+
+
+def _layout_checked(distortion: str, fix, free):
     if distortion not in DISTORTIONS:
         raise ValueError(f"distortion must be one of {tuple(DISTORTIONS)}, got {distortion!r}")
     model, nd = DISTORTIONS[distortion]
@@ -299,6 +317,9 @@ def _as_views(points, name, dim):
             stacked = np.asarray(points, dtype=float)
         except (TypeError, ValueError):
             stacked = None
+        if stacked is not None and stacked.ndim == 3 and stacked.shape[-1] == dim and len(
+                stacked) > 1 and np.isfinite(stacked).all():
+            return stacked  # (already a new array: no second copy)
         if stacked is not None and stacked.ndim in (3, 4):
             points = stacked
     if isinstance(points, np.ndarray) and points.ndim == 2:
@@ -309,7 +330,7 @@ def _as_views(points, name, dim):
             stacked = np.array(points, dtype=float).reshape(len(points), points.shape[1], dim)
         except (TypeError, ValueError) as e:
             raise TypeError(f"{name} must be a sequence of (N, {dim}) arrays, one per view") from e
-        if np.all(np.isfinite(stacked)):
+        if np.isfinite(stacked).all():
             return stacked
         points = list(stacked)  # the per-view checks below name the bad points
     try:
@@ -460,18 +481,18 @@ class CalibrationResult:
 
 def _schur_parts(U, V, W, mask):
     """The pose blocks' inverses `V_i^-1`, and on the free shared parameters the Jacobi-scaled
-    Schur complement `Sn = S / d d^T` (`d = sqrt(diag(S))`), `d`, its index and its eigenvalues."""
-    free = mask > 0
-    i = np.flatnonzero(free)
+    Schur complement `Sn = S / d d^T` (`d = sqrt(diag(S))`), `d`, its index and its eigenvalues and
+    eigenvectors (ascending; `_schur_cov` inverts `Sn` with them)."""
+    i = np.flatnonzero(mask)
     ix = (i[:, None], i)  # the free rows and columns (cheaper than np.ix_)
     Vinv = np.linalg.inv(V)
     S = U - (W @ Vinv @ np.swapaxes(W, 1, 2)).sum(0)  # (matmul: 10x faster than a 3-way einsum)
     Sf = S[ix]
     d = np.sqrt(np.abs(np.diag(Sf)))
-    d = np.where(d > 0, d, 1.0)
-    Sn = Sf / d[:, None] / d[None, :]
-    ev = np.linalg.eigvalsh(Sn) if free.any() else np.ones(1)
-    return Vinv, Sn, d, ix, ev
+    d[d == 0] = 1.0
+    Sn = Sf / np.outer(d, d)
+    ev, Q = np.linalg.eigh(Sn) if i.size else (np.ones(1), np.ones((0, 0)))
+    return Vinv, Sn, d, ix, (ev, Q)
 
 
 def damping_negligible(lam, U, V, parts, factor=0.1) -> bool:
@@ -486,22 +507,23 @@ def damping_negligible(lam, U, V, parts, factor=0.1) -> bool:
     factor, for the undamped one. It does not in a nearly singular problem, where the damping holds
     the weak directions back (the ratio is then far above 1). On the benchmark's views the ratio is
     1.5e-4 to 2.2e-3 at the sigma_tol stop (15 to 1000 views), all from the shared block."""
-    Vinv, Sn, d, ix, ev = parts
+    Vinv, Sn, d, ix, (ev, _) = parts
     lam = float(lam)
     dU = U.diagonal()[ix[1]]
     if dU.size and lam * float((np.maximum(dU, 1e-12 * dU.max()) / (d * d)).max()) > factor * ev[0]:
         return False
     # (few numpy calls: this runs after every calibration that stops on sigma_tol)
-    return lam * V.shape[-1] * float(np.einsum("vii,vii->vi", V, Vinv).max()) <= factor
+    diagonal = lambda M: np.diagonal(M, axis1=1, axis2=2)
+    return lam * V.shape[-1] * float((diagonal(V) * diagonal(Vinv)).max()) <= factor
 
 
 def _schur_cov(U, V, W, mask, s2, parts=None):
     """sigma^2 S^-1 on the free shared parameters, S the Schur complement of the pose blocks."""
-    Vinv, Sn, d, ix, ev = _schur_parts(U, V, W, mask) if parts is None else parts
+    Vinv, Sn, d, ix, (ev, Q) = _schur_parts(U, V, W, mask) if parts is None else parts
     rcond = ev[0] / ev[-1] if ev[-1] > 0 else 0.0
     cov = np.zeros_like(U)
-    if rcond > 0:
-        cov[ix] = s2 * np.linalg.inv(Sn) / d[:, None] / d[None, :]
+    if rcond > 0:  # Sn^-1 = Q diag(1 / ev) Q^T (one LAPACK call for the eigenvalues and the inverse)
+        cov[ix] = (Q * (s2 / ev)) @ Q.T / np.outer(d, d)
     return cov, rcond, Vinv
 
 
@@ -726,11 +748,13 @@ def _mono_result(model, tie, names, mask, sol, w, counts, size, distortion, loss
     poses = np.asarray(sol.views)
     e = np.asarray(sol.residuals)
     used = w > 0
-    sq = np.where(used, np.sum(e**2, -1), 0.0)
-    n_used = int(used.sum())
-    rms = float(np.sqrt(sq.sum() / n_used))
-    per_view = np.sqrt(sq.sum(1) / np.maximum(used.sum(1), 1))
-    wsq = float(np.sum(np.where(used, _drho_np(sq, loss, loss_scale) * sq, 0.0)))
+    sq = np.sum(e * e, -1)  # (the solver's residuals are 0 where the weight is)
+    per_point = used.sum(1)
+    n_used = int(per_point.sum())
+    total = float(sq.sum())
+    rms = float(np.sqrt(total / n_used))
+    per_view = np.sqrt(sq.sum(1) / np.maximum(per_point, 1))
+    wsq = total if loss == "l2" else float(np.sum(_drho_np(sq, loss, loss_scale) * sq))
     n_par = int(mask.sum()) + poses.shape[0] * poses.shape[1]
     dof = 2 * n_used - n_par
     s2 = wsq / dof if dof > 0 else np.nan
@@ -749,7 +773,7 @@ def _mono_result(model, tie, names, mask, sol, w, counts, size, distortion, loss
     std_a = np.sqrt(np.clip(np.diag(cov), 0, None))
     if tie:
         std_a[1] = a[1] * std_a[0]
-    if not np.all(np.isfinite(a)) or not np.all(np.isfinite(poses)):
+    if not (np.isfinite(a).all() and np.isfinite(poses).all()):
         converged = False
         reason = "not converged: the solution is not finite"
     # Per-view pose sigmas: diag of sigma^2 (V_i^-1 + V_i^-1 W_i^T S^-1 W_i V_i^-1).

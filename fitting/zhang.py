@@ -55,7 +55,7 @@ def plane_frames(object_points) -> tuple:
     """
     if isinstance(object_points, np.ndarray) or len({np.shape(X) for X in object_points}) == 1:
         Xs = np.asarray(object_points, float)
-        if Xs.ndim == 3 and Xs.shape[-1] == 3 and np.all(Xs[..., 2] == 0):
+        if Xs.ndim == 3 and Xs.shape[-1] == 3 and not Xs[..., 2].any():
             return Xs[..., :2], None
     xy, T, flat = [], [], True
     for i, X in enumerate(object_points):
