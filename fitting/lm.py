@@ -408,7 +408,12 @@ def _lm_impl(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xt
     def body(st):
         # (ha, hb, pred): the step from the kept point and its predicted decrease, computed at the
         # end of the previous pass (zero before the first pass, which evaluates the start).
-        a, b, cost, N, E, lam, nu, it, stop, first, cost0, ha, hb, pred = st
+        a, b, cost, N, E, lam, nu, it, stop, cost0, ha, hb, pred = st
+        # The first pass is the one that starts from an infinite cost: after it the kept cost is
+        # finite, or the loop has stopped (NONFINITE). (A flag in the loop's state was two more
+        # copies at the start of each pass, and one kernel too many ready at once there for XLA to
+        # run the pass on one thread: see `fitting.calibrate.CameraModel.linearize_views`.)
+        first = jnp.isinf(cost)
         # One reduction per test: a NaN or an infinity anywhere makes the sum non-finite.
         step_ok = jnp.isfinite(pred + jnp.sum(ha) + jnp.sum(hb))
         a1, b1 = a + ha, b + hb
@@ -447,16 +452,16 @@ def _lm_impl(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xt
         stop = jnp.where(first, stop_first, jnp.where(accept, stop_accepted, RUNNING))
         stop = jnp.where((stop == RUNNING) & (lam > 1e16), STALLED, stop)
         stop = jnp.where((stop == RUNNING) & (it >= max_iter), MAX_ITER, stop)
-        return (a, b, cost_new, N, E, lam, nu, it, stop, jnp.asarray(False),
-                jnp.where(first, cost1, cost0), ha, hb, pred)
+        return (a, b, cost_new, N, E, lam, nu, it, stop, jnp.where(first, cost1, cost0), ha, hb,
+                pred)
 
     inf = jnp.asarray(jnp.inf, f)
     N0 = (zeros(n, n), jnp.broadcast_to(jnp.pad(jnp.eye(p, dtype=f), ((0, 1), (n, 1))),
                                         (nv, p + 1, n + p + 1)))
     st = (shared0, views0, inf, N0, zeros(nv, P, k), jnp.asarray(lam0, f), jnp.asarray(2.0, f),
-          jnp.asarray(0), jnp.asarray(RUNNING), jnp.asarray(True), inf, zeros(n), zeros(nv, p),
+          jnp.asarray(0), jnp.asarray(RUNNING), inf, zeros(n), zeros(nv, p),
           jnp.asarray(0.0, f))
-    a, b, cost, N, E, lam, _, it, stop, *_, cost0, _, _, _ = lax.while_loop(
+    a, b, cost, N, E, lam, _, it, stop, cost0, _, _, _ = lax.while_loop(
         lambda st: st[8] == RUNNING, body, st)
     U, V, W, ga, gb = _split(N, n)
     return LMSolution(shared=a, views=b, cost=cost, initial_cost=cost0, iterations=it, stop=stop,
