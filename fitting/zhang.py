@@ -354,13 +354,25 @@ def nearest_rotation_vectors(B: np.ndarray) -> np.ndarray:
     return v * (2.0 * np.arctan2(nv, q[:, :1]) / np.where(nv > 0, nv, 1.0))
 
 
+def _inverse3(K) -> np.ndarray:
+    """The inverse of a 3 x 3 matrix by its adjugate, in Python floats: one numpy call instead of
+    LAPACK's (0.08 ms after an idle pause against 0.01 ms)."""
+    (a, b, c), (d, e, f), (g, h, i) = np.asarray(K, float).tolist()
+    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * A + b * B + c * C
+    if not det:
+        raise ValueError(f"the camera matrix is singular: {K}")
+    return np.array([[A, c * h - b * i, b * f - c * e], [B, a * i - c * g, c * d - a * f],
+                     [C, b * g - a * h, a * e - b * d]]) / det
+
+
 def poses_from_homographies(K, H, plane_T=None) -> np.ndarray:
     """`(V, 6)` poses `[rvec, tvec]` from `H ~ K [r1 r2 t]`, rotations projected onto SO(3).
 
     With `plane_T` (`(V, 4, 4)`, from `plane_frames`), the poses are of the object frame rather than
     the plane's.
     """
-    M = np.linalg.inv(np.asarray(K, float)) @ H
+    M = _inverse3(K) @ H
     n = np.sqrt(np.sum(M[:, :, :2] ** 2, axis=1))
     lam = 2.0 / (n[:, 0] + n[:, 1])
     lam = np.where(M[:, 2, 2] < 0, -lam, lam)  # the board must lie in front of the camera
