@@ -780,8 +780,11 @@ def _mono_result(model, tie, names, mask, sol, w, counts, size, distortion, loss
     cov_p = pose_covariance(Vinv, W, mask, cov, s2)
     std_ext = np.sqrt(np.clip(np.diagonal(cov_p, axis1=1, axis2=2), 0, None))
     K = _camera_matrix_from(a, tie)
-    residuals = [e[i, :c] for i, c in enumerate(counts)]
-    inliers = [used[i, :c] for i, c in enumerate(counts)]
+    if min(counts) == e.shape[1]:  # every view has the padded count: rows, without a slice each
+        residuals, inliers = list(e), list(used)
+    else:
+        residuals = [e[i, :c] for i, c in enumerate(counts)]
+        inliers = [used[i, :c] for i, c in enumerate(counts)]
     return CalibrationResult(
         rms=rms, camera_matrix=K, dist_coeffs=a[5:].copy(), rvecs=poses[:, :3].copy(),
         tvecs=poses[:, 3:].copy(), per_view_errors=per_view,
