@@ -23,7 +23,10 @@ host-driven loop around a compiled evaluation, with the small dense algebra in n
 dispatches, transfers and numpy calls than on arithmetic: a 15-view calibration took 15.7 ms that way
 and 8.1 ms this way (`benchmarks/bench_calibrate.py`, together with the structure-of-arrays
 model). Compile time is part of the first call, so the program is kept small: the model appears once,
-and the SPD solves are a short Gauss-Jordan loop rather than LAPACK calls (`_spd_solve`).
+and the SPD solves are a short Gauss-Jordan loop rather than LAPACK calls (`_spd_solve`). Its
+arguments go in as one float64 vector and its results come back as two (`_pack_args`, `_solution`):
+each array passed costs its own transfer and checks (fifteen arguments: 0.2 ms of dispatch at 15
+views, hot, against 0.02 ms for one vector; thirteen results: 0.1 ms to numpy against 0.03 ms).
 
 Damping is Marquardt's (`lambda * diag`), with Nielsen's gain-ratio update of lambda (Madsen, Nielsen and
 Tingleff, "Methods for non-linear least squares problems", 2004, section 3.2), except that a good step

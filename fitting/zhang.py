@@ -17,7 +17,11 @@ the points undistorted by that guess.
 This runs once per calibration, outside any gradient, in numpy on all views at once (views padded to
 a common point count, padded points weighted 0): its cost is the number of numpy calls, not the
 arithmetic (15 views, 810 points), so the work is arranged in few, batched calls: 0.6 ms at 15 views
-and 2.6 ms at 200, against 1.1 ms at 15 views for per-view lists with A built row by row. The same
+and 2.6 ms at 200 on a fast day, against 1.1 ms at 15 views for per-view lists with A built row by
+row. Weighted sums as products rather than `einsum`, one inversion for the DLT's inverse iteration
+rather than three solves, no `np.cross`, `K^-1` in Python floats and the nearest rotations by
+quaternion rather than SVD and Rodrigues took it from 1.54 to 1.14 ms at 15 views on a slow day
+(2026-12-19; 2.24 to 1.79 ms after an idle pause). The same
 algebra in JAX, compiled into the calibration program, took 1.8 ms off a 15-view calibration after an
 idle pause but added 1.1 s of compilation to the first one (about 100 small kernels), which the
 first-call budget cannot take.
