@@ -252,12 +252,13 @@ def parameter_names(distortion: str) -> tuple[str, ...]:
 def _layout(distortion: str, fix, free):
     """The model, its parameter names, the 0/1 mask of the free ones, the fixed names and whether
     the aspect ratio is tied (cached: every calibration asks, with few distinct settings)."""
-    fix = (fix,) if isinstance(fix, str) else fix
-    free = (free,) if isinstance(free, str) else free
+    fix = (fix,) if isinstance(fix, str) else tuple(fix)
+    free = (free,) if isinstance(free, str) else tuple(free)
     try:
-        model, names, mask, fixed, tie = _layout_cached(distortion, tuple(fix), tuple(free))
+        hash((distortion, fix, free))
     except TypeError:  # unhashable names: the checks name them
-        model, names, mask, fixed, tie = _layout_checked(distortion, fix, free)
+        return _layout_checked(distortion, fix, free)
+    model, names, mask, fixed, tie = _layout_cached(distortion, fix, free)
     return model, names, mask.copy(), fixed, tie
 
 
@@ -589,6 +590,8 @@ def _initial_shared(model: CameraModel, tie, fixed, obj, img, X, uv, w, image_si
         K0 = np.asarray(camera_matrix, float).reshape(3, 3)
         if not (np.all(np.isfinite(K0)) and K0[0, 0] > 0 and K0[1, 1] > 0):
             raise ValueError(f"camera_matrix must be finite with positive focal lengths, got {K0}")
+        if not np.linalg.det(K0):
+            raise ValueError(f"camera_matrix is singular (its last row should be [0, 0, 1]): {K0}")
         mode = "given"
         cfg = dict(K=K0, fisheye=model.model == "fisheye", check_tilt=not {"fx", "fy"} <= fixed)
     elif model.model == "fisheye":
@@ -752,7 +755,7 @@ def _mono_result(model, tie, names, mask, sol, w, counts, size, distortion, loss
     per_point = used.sum(1)
     n_used = int(per_point.sum())
     total = float(sq.sum())
-    rms = float(np.sqrt(total / n_used))
+    rms = float(np.sqrt(total / n_used)) if n_used else float("nan")
     per_view = np.sqrt(sq.sum(1) / np.maximum(per_point, 1))
     wsq = total if loss == "l2" else float(np.sum(_drho_np(sq, loss, loss_scale) * sq))
     n_par = int(mask.sum()) + poses.shape[0] * poses.shape[1]

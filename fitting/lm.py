@@ -80,6 +80,7 @@ columns of the normal equations are replaced by the identity), so one compiled p
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import re
@@ -502,13 +503,15 @@ def _lm_packed(fn, loss, layout, flat):
     (shared0, views0, data, weights, mask, scale, max_iter, xtol, ftol, gtol, lam0, sigma_tol,
      n_used) = jax.tree.unflatten(treedef, _unpack(shapes, flat))
     sol = _lm_impl(fn, loss, shared0, views0, data, weights, mask, scale,
-                   max_iter.astype(jnp.int32), xtol, ftol, gtol, lam0, sigma_tol, n_used)
+                   max_iter.astype(jnp.int64), xtol, ftol, gtol, lam0, sigma_tol, n_used)
     fields = [getattr(sol, name) for name in _SOLUTION_FIELDS]
     return jnp.concatenate([jnp.ravel(x).astype(flat.dtype) for x in fields]), sol.residuals
 
 
 _SOLUTION_FIELDS = ("shared", "views", "cost", "initial_cost", "iterations", "stop", "lam", "U", "V",
                     "W", "g_shared", "g_views")
+# `_solution` rebuilds an LMSolution from leaves in this order, then the residuals.
+assert _SOLUTION_FIELDS + ("residuals",) == tuple(f.name for f in dataclasses.fields(LMSolution))
 
 
 # LMSolution's pytree structure (its fields in order), to rebuild it from leaves: its `__init__` costs
@@ -601,8 +604,9 @@ def structured_lm(
     if mask is None:
         mask = np.ones_like(shared0)
     views0 = np.asarray(views0, np.float64)
-    layout, flat = _pack_args(shared0, views0, data, weights, mask, loss_scale, max_iter, xtol, ftol,
-                              gtol, lam0, sigma_tol, n_used)
+    layout, flat = _pack_args(shared0, views0, data, weights, mask, float(loss_scale), int(max_iter),
+                              float(xtol), float(ftol), float(gtol), float(lam0), float(sigma_tol),
+                              n_used)
     with jax.enable_x64(True):  # the solver works in float64 whatever the caller's setting
         out, residuals = _solve(fn, loss, layout, flat)
         return _solution(out, residuals, shared0.shape[0], *views0.shape)

@@ -183,7 +183,8 @@ def stereo_calibrate(
               max_iter=max_iter, xtol=xtol, ftol=ftol, gtol=gtol, sigma_tol=sigma_tol)
     all_fixed = tuple(names)
     if fix_intrinsic:
-        kw_fixed = dict(kw, fix=tuple(kw["fix"]) + all_fixed, free=())
+        fix = (kw["fix"],) if isinstance(kw["fix"], str) else tuple(kw["fix"])
+        kw_fixed = dict(kw, fix=fix + all_fixed, free=())
         mono_l = calibrate_camera(obj, imgl, size, camera_matrix=camera_matrix_left,
                                   dist_coeffs=dist_coeffs_left, **kw_fixed)
         mono_r = calibrate_camera(obj, imgr, size, camera_matrix=camera_matrix_right,

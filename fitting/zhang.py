@@ -21,10 +21,9 @@ and 2.6 ms at 200 on a fast day, against 1.1 ms at 15 views for per-view lists w
 row. Weighted sums as products rather than `einsum`, one inversion for the DLT's inverse iteration
 rather than three solves, no `np.cross`, `K^-1` in Python floats and the nearest rotations by
 quaternion rather than SVD and Rodrigues took it from 1.54 to 1.14 ms at 15 views on a slow day
-(2026-12-19; 2.24 to 1.79 ms after an idle pause). The same
-algebra in JAX, compiled into the calibration program, took 1.8 ms off a 15-view calibration after an
-idle pause but added 1.1 s of compilation to the first one (about 100 small kernels), which the
-first-call budget cannot take.
+(2026-12-19; 2.24 to 1.79 ms after an idle pause). The same algebra in JAX, compiled into the
+calibration program, took 1.8 ms off a 15-view calibration after an idle pause but added 1.1 s of
+compilation to the first one (about 100 small kernels), which the first-call budget cannot take.
 """
 
 from __future__ import annotations
@@ -190,6 +189,8 @@ def _dlt(a, c, s, w):
         # far from overflow.)
         Mi = np.linalg.inv(M)
         h = Mi @ (Mi @ Mi[:, :, 8:])
+        if not np.isfinite(h).all():  # a pivot far below rounding: as if exactly singular
+            raise np.linalg.LinAlgError
     except np.linalg.LinAlgError:  # exactly singular (rare once the views are checked)
         h = np.linalg.eigh(M)[1][..., :, :1]
     H = _similarity(c[1], s[1], inverse=True) @ h.reshape(V, 3, 3) @ _similarity(c[0], s[0])
@@ -332,24 +333,33 @@ def intrinsics_from_homographies(
     return np.array([[alpha / s, gamma / s, u0 / s + ox], [0, beta / s, v0 / s + oy], [0, 0, 1.0]])
 
 
-# Bar-Itzhack's symmetric 4 x 4 matrix of a 3 x 3 matrix B, as a linear map of B's entries
-# (`N.flat = B.flat @ _QUATERNION_MAP`): its eigenvector of the largest eigenvalue is the quaternion
-# (w, x, y, z) of the rotation nearest to B in the Frobenius norm (I. Y. Bar-Itzhack, "New method for
-# extracting the quaternion from a rotation matrix", J. Guidance 23(6), 2000).
-_QUATERNION_MAP = np.zeros((9, 16))
-for _i, _terms in enumerate([
-        "+00 +11 +22", "+21 -12", "+02 -20", "+10 -01",
-        "+21 -12", "+00 -11 -22", "+01 +10", "+02 +20",
-        "+02 -20", "+01 +10", "-00 +11 -22", "+12 +21",
-        "+10 -01", "+02 +20", "+12 +21", "-00 -11 +22"]):
-    for _t in _terms.split():
-        _QUATERNION_MAP[3 * int(_t[1]) + int(_t[2]), _i] = 1.0 if _t[0] == "+" else -1.0
+# The symmetric 4 x 4 matrix N of a 3 x 3 matrix B (Horn's N, scalar first, for an active rotation
+# matrix as `rotation_np` gives; 3x Bar-Itzhack's K3, which is scalar last and for the transposed,
+# attitude matrix), as a linear map of B's entries (`N.flat = B.flat @ _QUATERNION_MAP`): its
+# eigenvector of the largest eigenvalue is the quaternion (w, x, y, z) of the rotation nearest to B in
+# the Frobenius norm (I. Y. Bar-Itzhack, "New method for extracting the quaternion from a rotation
+# matrix", J. Guidance 23(6), 2000; B. K. P. Horn, "Closed-form solution of absolute orientation using
+# unit quaternions", JOSA A 4(4), 1987).
+def _quaternion_map() -> np.ndarray:
+    L = np.zeros((9, 16))
+    for k, terms in enumerate([
+            "+00 +11 +22", "+21 -12", "+02 -20", "+10 -01",
+            "+21 -12", "+00 -11 -22", "+01 +10", "+02 +20",
+            "+02 -20", "+01 +10", "-00 +11 -22", "+12 +21",
+            "+10 -01", "+02 +20", "+12 +21", "-00 -11 +22"]):
+        for t in terms.split():
+            L[3 * int(t[1]) + int(t[2]), k] = 1.0 if t[0] == "+" else -1.0
+    return L
+
+
+_QUATERNION_MAP = _quaternion_map()
 
 
 def nearest_rotation_vectors(B: np.ndarray) -> np.ndarray:
     """Rotation vectors `(V, 3)` of the rotations nearest (Frobenius norm) to `(V, 3, 3)` matrices, the
-    projection onto SO(3) that an SVD gives (`U diag(1, 1, det(U V^T)) V^T`), here by Bar-Itzhack's
-    quaternion: one batched 4 x 4 `eigh` and no conversion from a matrix (an angle in [0, pi])."""
+    projection onto SO(3) that an SVD gives (`U diag(1, 1, det(U V^T)) V^T`), here by Horn's and
+    Bar-Itzhack's quaternion: one batched 4 x 4 `eigh` and no conversion from a matrix (an angle in
+    [0, pi])."""
     N = (B.reshape(len(B), 9) @ _QUATERNION_MAP).reshape(-1, 4, 4)
     q = np.linalg.eigh(N)[1][:, :, 3]  # (w, x, y, z) up to sign
     q = q * np.where(q[:, :1] < 0, -1.0, 1.0)

@@ -250,12 +250,13 @@ def test_homographies_match_diffcam_and_zhang_recovers_truth():
         np.testing.assert_allclose(p[3:], t, rtol=1e-4)
 
 
-@given(st.integers(0, 2**32 - 1), st.floats(0.0, np.pi), st.floats(0.0, 0.3))
+@given(st.integers(0, 2**32 - 1), st.floats(0.0, np.pi), st.floats(0.0, 0.1))
 @settings(max_examples=60, deadline=None)
 def test_nearest_rotation_is_the_svd_projection(seed, angle, noise):
-    # Bar-Itzhack's quaternion (poses_from_homographies) against the SVD projection onto SO(3) with
-    # the determinant fixed, then Rodrigues: the same rotation, at any angle (0 and pi included) and
-    # for matrices some way off a rotation.
+    # The quaternion projection (poses_from_homographies) against the SVD projection onto SO(3) with
+    # the determinant fixed, compared as matrices: the same rotation, at any angle (0 and pi
+    # included) and for matrices some way off a rotation (not so far that the nearest rotation is
+    # ill-conditioned).
     rng = np.random.default_rng(seed)
     axis = rng.normal(size=(4, 3))
     r = axis / np.linalg.norm(axis, axis=1, keepdims=True) * np.array([angle, 0.0, np.pi, 1e-9])[:, None]

@@ -119,9 +119,9 @@ def test_unknown_compiler_option_is_dropped(monkeypatch):
     assert bogus in opts
     monkeypatch.setattr(lm, "_lm_options", opts)
     monkeypatch.setattr(lm, "_lm", lm._build(opts))
+    layout, flat = lm._pack_args(a, b, jnp.asarray(d), w, np.ones(3), 1.0, 5, 1e-12, 1e-14, 1e-12,
+                                 1e-6, 0.0, float(w.size))
     with pytest.raises(Exception, match=bogus):  # the premise: this jaxlib rejects it
-        layout, flat = lm._pack_args(a, b, jnp.asarray(d), w, np.ones(3), 1.0, 5, 1e-12, 1e-14,
-                                     1e-12, 1e-6, 0.0, float(w.size))
         lm._lm.lower(Circles(), "l2", layout, flat).compile()
     sol = lm.structured_lm(Circles(), a, b, jnp.asarray(d), w)
     assert lm._UNSUPPORTED == dropped | {bogus} and bogus not in lm._lm_options

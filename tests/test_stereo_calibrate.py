@@ -53,7 +53,8 @@ def test_bouguet_stereo_rms_not_worse_than_opencv(bouguet):
 
 def test_fix_intrinsic_keeps_cameras(bouguet):
     obj, il, ir, res = bouguet
-    r2 = stereo_calibrate(obj, il, ir, (640, 480), fix=("k3",), fix_intrinsic=True,
+    # (fix as a single name, as calibrate_camera takes it: not split into letters)
+    r2 = stereo_calibrate(obj, il, ir, (640, 480), fix="k3", fix_intrinsic=True,
                           camera_matrix_left=res.camera_matrix_left,
                           dist_coeffs_left=res.dist_coeffs_left,
                           camera_matrix_right=res.camera_matrix_right,
