@@ -709,6 +709,12 @@ def calibrate_camera(
             if not out.any():
                 break
             w = np.where(out, 0.0, w)
+            few = np.flatnonzero((w > 0).sum(1) < 4)
+            if few.size:  # its pose would be undetermined (a singular block), not a clear result
+                raise ValueError(
+                    f"view(s) {few.tolist()}: fewer than 4 corners left after rejecting the "
+                    f"outliers beyond {reject_outliers} sigma: the view does not fit the others "
+                    "(wrong corner order, another board, a bad detection); remove it")
             rejected += [(int(i), int(j)) for i, j in zip(*np.nonzero(out))]
             sol = solve(sol.shared, sol.views, w)
         rejected.sort()

@@ -420,6 +420,12 @@ def test_robust_loss_and_outlier_rejection(views):
     assert abs(rej.camera_matrix[0, 0] - fx) < rej.std_intrinsics[0]
     assert not rej.inliers[flat[pick[0]][0]][flat[pick[0]][1]]
     assert abs(rej.rms - clean.rms) < 0.05
+    # A whole view that fits nothing loses every corner: a clear error naming it, not a singular
+    # pose block (numpy's LinAlgError before).
+    wrong = [x.copy() for x in img]
+    wrong[3] = wrong[3] + rng.normal(scale=40.0, size=wrong[3].shape)
+    with pytest.raises(ValueError, match=r"view\(s\) \[3\]: fewer than 4 corners"):
+        calibrate_camera(obj, wrong, SIZE, reject_outliers=3.0)
 
 
 def test_monte_carlo_sigma_is_honest():
