@@ -249,11 +249,15 @@ def parameter_names(distortion: str) -> tuple[str, ...]:
     return INTRINSIC_NAMES + (FISHEYE_NAMES if model == "fisheye" else OPENCV_NAMES[:nd])
 
 
+def names_tuple(names) -> tuple:
+    """`fix=` / `free=` as a tuple of names: one name may be given as a string."""
+    return (names,) if isinstance(names, str) else tuple(names)
+
+
 def _layout(distortion: str, fix, free):
     """The model, its parameter names, the 0/1 mask of the free ones, the fixed names and whether
     the aspect ratio is tied (cached: every calibration asks, with few distinct settings)."""
-    fix = (fix,) if isinstance(fix, str) else tuple(fix)
-    free = (free,) if isinstance(free, str) else tuple(free)
+    fix, free = names_tuple(fix), names_tuple(free)
     try:
         hash((distortion, fix, free))
     except TypeError:  # unhashable names: the checks name them
@@ -273,10 +277,6 @@ def _layout_checked(distortion: str, fix, free):
         raise ValueError(f"distortion must be one of {tuple(DISTORTIONS)}, got {distortion!r}")
     model, nd = DISTORTIONS[distortion]
     names = parameter_names(distortion)
-    if isinstance(fix, str):
-        fix = (fix,)
-    if isinstance(free, str):
-        free = (free,)
     for f in free:
         if f != "skew":
             raise ValueError(f"free= only accepts 'skew' (everything else is free unless fixed), "
@@ -752,7 +752,7 @@ def settle_sigma_tol(solve, sol, mask, max_iter):
 
 
 def _mono_result(model, tie, names, mask, sol, w, counts, size, distortion, loss, loss_scale,
-                 rejected, K0, method, parts=None):
+                 rejected, K0, method, parts):
     a = np.asarray(sol.shared)
     poses = np.asarray(sol.views)
     e = np.asarray(sol.residuals)

@@ -28,6 +28,7 @@ from .calibrate import (
     _schur_cov,
     calibrate_camera,
     check_views,
+    names_tuple,
     pad_views,
     pose_covariance,
     rotate,
@@ -176,6 +177,7 @@ def stereo_calibrate(
     size = _image_size(image_size)
     obj, imgl = check_views(object_points, image_points_left, "image_points_left")
     _, imgr = check_views(object_points, image_points_right, "image_points_right")
+    fix = names_tuple(fix)  # (read once: it is passed on below)
     model, names, mask, fixed, tie = _layout(distortion, fix, free)
     if fix_intrinsic and (camera_matrix_left is None or camera_matrix_right is None):
         raise ValueError("fix_intrinsic=True needs camera_matrix_left and camera_matrix_right")
@@ -183,7 +185,6 @@ def stereo_calibrate(
               max_iter=max_iter, xtol=xtol, ftol=ftol, gtol=gtol, sigma_tol=sigma_tol)
     all_fixed = tuple(names)
     if fix_intrinsic:
-        fix = (kw["fix"],) if isinstance(kw["fix"], str) else tuple(kw["fix"])
         kw_fixed = dict(kw, fix=fix + all_fixed, free=())
         mono_l = calibrate_camera(obj, imgl, size, camera_matrix=camera_matrix_left,
                                   dist_coeffs=dist_coeffs_left, **kw_fixed)
