@@ -117,8 +117,10 @@ class CameraModel:
           for which `d Xc / d w = -[R X]x` per point; the factor `blockdiag(Jl(rvec), I)`, with the
           left Jacobian `Jl` of SO(3), maps them to rvec columns on the view's small blocks.
         - The pinhole and the perspective division are differentiated by hand; only the
-          distortion (elementwise in x, y, so any diffcam model) goes through forward mode, with
-          `2 + nd` tangents.
+          distortion (elementwise in x, y, so any diffcam model) goes through forward mode: 2
+          tangents in (x, y), then `nd` in the coefficients alone. (One pass with `2 + nd`
+          tangents in both carried the zero parts of each along: twice the arithmetic, 299 000
+          against 142 000 flops per 15 x 54 points for opencv5 by XLA's count.)
         - The camera-frame points and the distortion with its derivatives are materialised behind
           fences (`diffcam._fusion.fenced`). Without them XLA computes the whole chain again inside
           each of the ~30 columns it assembles. The columns are assembled behind fences too, in
@@ -149,10 +151,14 @@ class CameraModel:
             x, y = F[3], F[4]
             dist = lambda x, y, d: self.distortion(d).distort_xy(x, y)
             ones = jnp.ones_like(x)
-            (xd, yd), (dxd, dyd) = jax.vmap(
-                lambda tx, ty, td: jax.jvp(dist, (x, y, d), (tx * ones, ty * ones, td)),
-                out_axes=(None, 0))(Em[:, 0], Em[:, 1], Em[:, 2:])
-            return jnp.concatenate([jnp.stack([xd, yd]), dxd, dyd])
+            (xd, yd), (dxs, dys) = jax.vmap(
+                lambda tx, ty: jax.jvp(lambda x, y: dist(x, y, d), (x, y), (tx * ones, ty * ones)),
+                out_axes=(None, 0))(Em[:2, 0], Em[:2, 1])
+            if self.nd == 0:
+                return jnp.concatenate([jnp.stack([xd, yd]), dxs, dys])
+            _, (dxk, dyk) = jax.vmap(lambda td: jax.jvp(lambda d: dist(x, y, d), (d,), (td,)),
+                                     out_axes=(None, 0))(Em[2:, 2:])
+            return jnp.concatenate([jnp.stack([xd, yd]), dxs, dxk, dys, dyk])
 
         # F is passed whole to the fences: slices of it as operands would be kernels of their own.
         D = fenced(live, distort, F, a[5:5 + self.nd])

@@ -494,6 +494,21 @@ def test_hand_jacobian_matches_jacfwd():
                                            atol=1e-9 * float(jnp.max(jnp.abs(want))))
 
 
+def test_pinhole_without_distortion_matches_opencv():
+    # distortion="none" (no coefficient columns in the solver's Jacobian) against cv2.calibrateCamera
+    # with every distortion term held at 0, on distortion-free views.
+    obj, img = synthetic_views(12, seed=3, D=np.zeros(5))
+    res = calibrate_camera(obj, img, SIZE, distortion="none", sigma_tol=0)
+    flags = (cv2.CALIB_FIX_K1 | cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST)
+    rms, K, D, _, _ = cv2.calibrateCamera(f32(obj), f32(img), SIZE, None, None, flags=flags,
+                                          criteria=TIGHT)
+    assert res.converged, res.reason
+    assert res.dist_coeffs.shape == (0,)
+    assert abs(res.rms - rms) <= 1e-8
+    np.testing.assert_allclose(res.camera_matrix, K, atol=1e-5)
+    assert np.all(res.std_intrinsics[:4] > 0)
+
+
 def test_fisheye_matches_opencv_fisheye_calibrate():
     # A fisheye lens (Kannala-Brandt k1..k4) on 13 synthetic views, 0.2 px noise: the same minimum as
     # cv2.fisheye.calibrate (skew fixed, extrinsics recomputed) from diffcam's own initialisation
