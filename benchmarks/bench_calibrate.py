@@ -12,6 +12,13 @@ more iteration at 15, 50 and 1000 views).
 
 On a shared machine the wall-clock numbers depend on the load (printed); the CPU times much less.
 
+Then the same calls back to back: each library calibrates the same views n times in a row (after one
+untimed call), the blocks alternating with a pause between them, and the median over rounds of the
+time per call. After a pause every call starts with cold CPU caches, which on the development VM
+costs a short call more than a long one (a trivial jitted `x + 1` takes 0.05 ms hot and 0.4 ms after
+a 50 ms pause); back to back is the rate at which calibrations follow each other (bootstrap
+resampling, a calibration per batch of frames). OpenCV's time per call is about the same both ways.
+
 `--cpus 0` runs the whole benchmark (both solvers, and the first-call subprocess) on CPU 0 only, for
 comparing the solvers' own cost without the cost of handing work between cores. On the 2-core
 development machine (a VM), XLA's runtime passes the calibration's small kernels between its threads,
@@ -33,7 +40,7 @@ four sizes it takes about 3 minutes.
     python benchmarks/bench_calibrate.py [--views 15 50 200 1000] [--repeats 7] [--first-calls 3]
                                          [--cpus 0] [--phases]
 
-With the defaults (all four sizes) a run takes 1-2 minutes on the 2-core development machine.
+With the defaults (all four sizes) a run takes 1.5-2.5 minutes on the 2-core development machine.
 """
 
 from __future__ import annotations
@@ -77,6 +84,21 @@ def _timed(f):
     t0, c0 = time.perf_counter(), time.process_time()
     out = f()
     return out, time.perf_counter() - t0, time.process_time() - c0
+
+
+def back_to_back(calls: dict, n: int, rounds: int) -> dict:
+    """Median time per call (ms) of each of `calls` (name -> function) run `n` times in a row after
+    one untimed call, the blocks of the different calls alternating after a pause."""
+    times = {k: [] for k in calls}
+    for _ in range(rounds):
+        for k, f in calls.items():
+            time.sleep(0.1)  # (OpenCV's spinning worker threads, see `_timed`)
+            f()
+            t0 = time.perf_counter()
+            for _ in range(n):
+                f()
+            times[k].append((time.perf_counter() - t0) / n)
+    return {k: float(np.median(v)) * 1e3 for k, v in times.items()}
 
 
 def first_call(views: int) -> dict:
@@ -178,6 +200,18 @@ def main(argv=None):
               f"{mr[1] / mo[1]:5.1f}x {abs(res.rms - out[0]):10.2e} "
               f"{np.max(np.abs(res.camera_matrix - out[1])):8.1e} {res.iterations:>6d}"
               + ("" if res.converged else f"  NOT CONVERGED: {res.reason}"), flush=True)
+    print("back to back: n calls in a row, median time per call (ms)")
+    print(f"{'views':>6} {'n':>4} {'cv2':>9} {'ours':>9} {'ratio':>6}")
+    for v in args.views:
+        obj, img = synthetic_views(v, seed=v)
+        o32, i32 = f32(obj), f32(img)
+        n = max(2, 300 // v)
+        t = back_to_back({"cv2": lambda: cv2.calibrateCamera(o32, i32, SIZE, None, None,
+                                                             criteria=TIGHT),
+                          "ours": lambda: calibrate_camera(obj, img, SIZE)},
+                         n, args.repeats if v <= 200 else 3)
+        print(f"{v:6d} {n:4d} {t['cv2']:9.2f} {t['ours']:9.2f} {t['cv2'] / t['ours']:5.1f}x",
+              flush=True)
     for v in sorted({args.views[0], 15}):
         runs = [first_call(v) for _ in range(args.first_calls)]
         wall = np.median([r["wall"] for r in runs])
