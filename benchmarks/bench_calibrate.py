@@ -13,11 +13,13 @@ more iteration at 15, 50 and 1000 views).
 On a shared machine the wall-clock numbers depend on the load (printed); the CPU times much less.
 
 Then the same calls back to back: each library calibrates the same views n times in a row (after one
-untimed call), the blocks alternating with a pause between them, and the median over rounds of the
-time per call. After a pause every call starts with cold CPU caches, which on the development VM
-costs a short call more than a long one (a trivial jitted `x + 1` takes 0.05 ms hot and 0.4 ms after
-a 50 ms pause); back to back is the rate at which calibrations follow each other (bootstrap
-resampling, a calibration per batch of frames). OpenCV's time per call is about the same both ways.
+untimed call; n = max(2, 300 // views): 20 / 6 / 2 / 2), the blocks alternating with a pause between
+them, and the median over `--repeats` rounds (at most 3 above 200 views) of the time per call. After
+a pause every call starts with cold CPU caches, which on the development VM costs a short call more
+than a long one (a trivial jitted `x + 1` takes 0.05 ms hot and 0.4 ms after a 50 ms pause); back
+to back is the rate at which calibrations follow each other (bootstrap resampling, a calibration per
+batch of frames). OpenCV gains from it too: at 15 views 19-28 ms back to back against 26-42 ms after
+the pause (five runs on 2026-12-19).
 
 `--cpus 0` runs the whole benchmark (both solvers, and the first-call subprocess) on CPU 0 only, for
 comparing the solvers' own cost without the cost of handing work between cores. On the 2-core
@@ -209,7 +211,7 @@ def main(argv=None):
         t = back_to_back({"cv2": lambda: cv2.calibrateCamera(o32, i32, SIZE, None, None,
                                                              criteria=TIGHT),
                           "ours": lambda: calibrate_camera(obj, img, SIZE)},
-                         n, args.repeats if v <= 200 else 3)
+                         n, args.repeats if v <= 200 else min(args.repeats, 3))
         print(f"{v:6d} {n:4d} {t['cv2']:9.2f} {t['ours']:9.2f} {t['cv2'] / t['ours']:5.1f}x",
               flush=True)
     for v in sorted({args.views[0], 15}):
