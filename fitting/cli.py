@@ -83,18 +83,38 @@ def _detect(images, args, out):
     return det
 
 
-def _fmt_std(names, values, std, out):
+def _fmt_std(names, values, std, out, fixed=frozenset(), tied=False):
+    """One line per parameter: its value and 1σ, or "(fixed)" for one held at its initial value;
+    with `tied`, fy's line says that fy / fx is held."""
     for nm, v, s in zip(names, values, std, strict=True):
-        print(f"  {nm:>6} = {v:12.6g}  ± {s:.3g} (1σ)", file=out)
+        if tied and nm == "fy":
+            print(f"  {nm:>6} = {v:12.6g}  ± {s:.3g} (1σ; fy / fx fixed)", file=out)
+        elif nm in fixed:
+            print(f"  {nm:>6} = {v:12.6g}  (fixed)", file=out)
+        else:
+            print(f"  {nm:>6} = {v:12.6g}  ± {s:.3g} (1σ)", file=out)
 
 
-def _camera_lines(K, D, std, distortion, out, skew_std=0.0):
-    names = FISHEYE_STD_NAMES if distortion == "fisheye" else STD_NAMES
+def _camera_lines(K, D, std, args, out, skew_std=0.0):
+    from .calibrate import _layout
+
+    free = ("skew",) if args.free_skew else ()
+    _, _, _, fixed, tied = _layout(args.distortion, tuple(args.fix), free)
+    names = FISHEYE_STD_NAMES if args.distortion == "fisheye" else STD_NAMES
     vals = [K[0, 0], K[1, 1], K[0, 2], K[1, 2], *D]
     n = 4 + len(D)
-    _fmt_std(names[:n], vals, std[:n], out)
+    _fmt_std(names[:n], vals, std[:n], out, fixed, tied)
     if K[0, 1] != 0 or skew_std:
-        print(f"  {'skew':>6} = {K[0, 1]:12.6g}  ± {skew_std:.3g} (1σ)", file=out)
+        _fmt_std(("skew",), (K[0, 1],), (skew_std,), out, fixed)
+
+
+def _status(converged: bool, reason: str) -> str:
+    """The solver's verdict and its reason, without saying "converged" twice."""
+    if converged:
+        return reason if reason.startswith("converged") else f"converged ({reason})"
+    if reason.startswith("not converged: "):
+        return "NOT CONVERGED: " + reason[len("not converged: "):]
+    return f"NOT CONVERGED ({reason})"
 
 
 def _run_calibrate(args) -> int:
@@ -119,11 +139,9 @@ def _run_calibrate(args) -> int:
     fixed = ", ".join(args.fix) if args.fix else "none"
     print(f"model {args.distortion} (fixed: {fixed}), loss {args.loss}; init: {res.init_method}",
           file=out)
-    status = "converged" if res.converged else "NOT CONVERGED"
-    print(f"rms {res.rms:.4f} px over {sum(int(i.sum()) for i in res.inliers)} corners; {status} "
-          f"({res.reason}; {res.iterations} iterations)", file=out)
-    _camera_lines(res.camera_matrix, res.dist_coeffs, res.std_intrinsics, args.distortion, out,
-                  res.std_skew)
+    print(f"rms {res.rms:.4f} px over {sum(int(i.sum()) for i in res.inliers)} corners; "
+          f"{_status(res.converged, res.reason)}; {res.iterations} iterations", file=out)
+    _camera_lines(res.camera_matrix, res.dist_coeffs, res.std_intrinsics, args, out, res.std_skew)
     worst = int(np.argmax(res.per_view_errors))
     print(f"per-view rms {res.per_view_errors.min():.3f} .. {res.per_view_errors.max():.3f} px "
           f"(worst: {os.path.basename(det.used[worst])})", file=out)
@@ -186,14 +204,13 @@ def _run_stereo(args) -> int:
     res = stereo_calibrate(obj, il, ir, dl.image_size, distortion=args.distortion,
                            fix=tuple(args.fix), free=("skew",) if args.free_skew else (),
                            loss=args.loss, loss_scale=args.loss_scale)
-    status = "converged" if res.converged else "NOT CONVERGED"
-    print(f"rms {res.rms:.4f} px (both cameras); {status} ({res.reason})", file=out)
+    print(f"rms {res.rms:.4f} px (both cameras); {_status(res.converged, res.reason)}", file=out)
     print("left camera:", file=out)
-    _camera_lines(res.camera_matrix_left, res.dist_coeffs_left, res.std_intrinsics_left,
-                  args.distortion, out)
+    _camera_lines(res.camera_matrix_left, res.dist_coeffs_left, res.std_intrinsics_left, args,
+                  out)
     print("right camera:", file=out)
-    _camera_lines(res.camera_matrix_right, res.dist_coeffs_right, res.std_intrinsics_right,
-                  args.distortion, out)
+    _camera_lines(res.camera_matrix_right, res.dist_coeffs_right, res.std_intrinsics_right, args,
+                  out)
     print("rig (X_right = R X_left + T):", file=out)
     _fmt_std(("om_x", "om_y", "om_z", "T_x", "T_y", "T_z"), [*res.om, *res.T],
              [*res.std_om, *res.std_T], out)

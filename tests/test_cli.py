@@ -30,6 +30,9 @@ def test_calibrate_bundled_images_json_yaml_plot(tmp_path, capsys):
         assert key in obj
     assert len(obj["views_used"]) == 13 and obj["views_skipped"] == []
     assert "rms" in captured.err and "fx" in captured.err  # the human summary went to stderr
+    # k3 is held: no sigma of 0 for it, and the verdict says "converged" once
+    assert "k3 =            0  (fixed)" in captured.err and "± 0 " not in captured.err
+    assert "converged (converged" not in captured.err and "; converged: " in captured.err
     ref = bouguet_reference()["individual_calibrations_loaded (Calib_Results_left/right.mat)"]
     K = np.array(obj["camera_matrix"])
     assert abs(K[0, 0] - ref["left"]["fc"][0]) <= ref["left"]["fc_pm"][0]
