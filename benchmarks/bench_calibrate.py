@@ -15,11 +15,11 @@ On a shared machine the wall-clock numbers depend on the load (printed); the CPU
 Then the same calls back to back: each library calibrates the same views n times in a row (after one
 untimed call; n = max(2, 300 // views): 20 / 6 / 2 / 2), the blocks alternating with a pause between
 them, and the median over `--repeats` rounds (at most 3 above 200 views) of the time per call. After
-a pause every call starts with cold CPU caches, which on the development VM costs a short call more
-than a long one (a trivial jitted `x + 1` takes 0.05 ms hot and 0.4 ms after a 50 ms pause); back
-to back is the rate at which calibrations follow each other (bootstrap resampling, a calibration per
-batch of frames). OpenCV gains from it too: at 15 views 19-28 ms back to back against 26-42 ms after
-the pause (five runs on 2026-12-19).
+a pause every call starts cold (the caches, and the VM's CPU after idling), which on the development
+VM costs a short call more than a long one (a trivial jitted `x + 1` takes 0.05 ms hot and 0.4 ms
+after a 50 ms pause); back to back is the rate at which calibrations follow each other (bootstrap
+resampling, a calibration per batch of frames). OpenCV gains from it too: at 15 views 19-28 ms back
+to back against 26-42 ms after the pause (five runs on 2026-12-19).
 
 `--cpus 0` runs the whole benchmark (both solvers, and the first-call subprocess) on CPU 0 only, for
 comparing the solvers' own cost without the cost of handing work between cores. On the 2-core
