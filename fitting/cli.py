@@ -87,7 +87,7 @@ def _fmt_std(names, values, std, out, fixed=frozenset(), tied=False):
     """One line per parameter: its value and 1σ, or "(fixed)" for one held at its initial value;
     with `tied`, fy's line says that fy / fx is held."""
     for nm, v, s in zip(names, values, std, strict=True):
-        if tied and nm == "fy":
+        if tied and nm == "fy" and "fx" not in fixed:
             print(f"  {nm:>6} = {v:12.6g}  ± {s:.3g} (1σ; fy / fx fixed)", file=out)
         elif nm in fixed:
             print(f"  {nm:>6} = {v:12.6g}  (fixed)", file=out)
@@ -112,8 +112,9 @@ def _status(converged: bool, reason: str) -> str:
     """The solver's verdict and its reason, without saying "converged" twice."""
     if converged:
         return reason if reason.startswith("converged") else f"converged ({reason})"
-    if reason.startswith("not converged: "):
-        return "NOT CONVERGED: " + reason[len("not converged: "):]
+    for head in ("not converged: ", "not determined: "):
+        if reason.startswith(head):
+            return head.upper() + reason[len(head):]
     return f"NOT CONVERGED ({reason})"
 
 
@@ -207,10 +208,10 @@ def _run_stereo(args) -> int:
     print(f"rms {res.rms:.4f} px (both cameras); {_status(res.converged, res.reason)}", file=out)
     print("left camera:", file=out)
     _camera_lines(res.camera_matrix_left, res.dist_coeffs_left, res.std_intrinsics_left, args,
-                  out)
+                  out, res.std_skew_left)
     print("right camera:", file=out)
     _camera_lines(res.camera_matrix_right, res.dist_coeffs_right, res.std_intrinsics_right, args,
-                  out)
+                  out, res.std_skew_right)
     print("rig (X_right = R X_left + T):", file=out)
     _fmt_std(("om_x", "om_y", "om_z", "T_x", "T_y", "T_z"), [*res.om, *res.T],
              [*res.std_om, *res.std_T], out)

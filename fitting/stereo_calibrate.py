@@ -62,8 +62,9 @@ class StereoCalibrationResult:
     `rms`; `camera_matrix_left/right`, `dist_coeffs_left/right`; `R`, `T` (right <- left), `om`
     (`rvec` of R); `E`, `F`; `rvecs`, `tvecs` (board -> left camera per view); `per_view_errors`
     (V x 2: left, right RMS per view, as `cv2.stereoCalibrate`'s perViewErrors); 1-sigma values
-    `std_intrinsics_left/right` (OpenCV's 18-entry order), `std_om`, `std_T`, `std_extrinsics`;
-    `covariance` of the shared block (`param_names` order); `converged`, `reason`, `iterations`.
+    `std_intrinsics_left/right` (OpenCV's 18-entry order), `std_om`, `std_T`, `std_extrinsics`,
+    `std_skew_left/right` (0 when the skew is fixed, as by default); `covariance` of the shared
+    block (`param_names` order); `converged`, `reason`, `iterations`.
     """
 
     rms: float
@@ -94,6 +95,8 @@ class StereoCalibrationResult:
     distortion: str
     residuals_left: list
     residuals_right: list
+    std_skew_left: float = 0.0
+    std_skew_right: float = 0.0
 
     @property
     def model(self) -> str:
@@ -270,4 +273,5 @@ def stereo_calibrate(
         covariance=cov, param_names=pnames, sigma=float(np.sqrt(s2)), converged=converged,
         reason=reason, iterations=int(sol.iterations), image_size=size, distortion=distortion,
         residuals_left=[e[i, :c] for i, c in enumerate(counts)],
-        residuals_right=[e[i, P:P + c] for i, c in enumerate(counts)])
+        residuals_right=[e[i, P:P + c] for i, c in enumerate(counts)],
+        std_skew_left=float(std_l[4]), std_skew_right=float(std_r[4]))

@@ -42,6 +42,27 @@ def test_calibrate_bundled_images_json_yaml_plot(tmp_path, capsys):
     assert os.path.getsize(plot + ".png") > 10_000 and f"wrote {plot}.png" in captured.err
 
 
+def test_summary_lines():
+    # The human summary: a held parameter says so instead of "± 0", a tied fy says what is held
+    # (and is held outright when fx is), and the verdict does not repeat itself.
+    import io
+
+    from fitting.cli import _fmt_std, _status
+
+    out = io.StringIO()
+    _fmt_std(("fx", "fy", "k3"), (500.0, 505.0, 0.0), (0.4, 0.41, 0.0), out, {"fy", "k3"}, True)
+    _fmt_std(("fx", "fy"), (500.0, 505.0), (0.0, 0.0), out, {"fx", "fy"}, True)
+    lines = out.getvalue().splitlines()
+    assert lines[0].endswith("± 0.4 (1σ)") and lines[1].endswith("± 0.41 (1σ; fy / fx fixed)")
+    assert lines[2].endswith("0  (fixed)") and lines[3].endswith("(fixed)")
+    assert lines[4].endswith("(fixed)")
+    assert _status(True, "converged: x") == "converged: x"
+    assert _status(False, "not converged: reached max_iter iterations") == (
+        "NOT CONVERGED: reached max_iter iterations")
+    assert _status(False, "not determined: singular") == "NOT DETERMINED: singular"
+    assert _status(False, "converged: x") == "NOT CONVERGED (converged: x)"
+
+
 def test_bad_arguments(tmp_path, capsys):
     assert main(["calibrate", str(tmp_path / "none*.png"), "--pattern", "9x6", "--square",
                  "30"]) == 2
@@ -59,6 +80,7 @@ def test_calibrate_stereo_json(capsys):
     captured = capsys.readouterr()
     assert rc == 0, captured.err
     obj = json.loads(captured.out)
+    assert "k3 =            0  (fixed)" in captured.err and "± 0 " not in captured.err
     g = bouguet_reference()["after_global_stereo_optimisation (7 iterations)"]
     assert np.all(np.abs(np.array(obj["T"]) - g["T_mm"]) <= g["T_pm"])
     for key in ("camera_matrix_left", "camera_matrix_right", "dist_coeffs_left", "R", "E", "F"):

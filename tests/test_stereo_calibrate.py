@@ -51,6 +51,18 @@ def test_bouguet_stereo_rms_not_worse_than_opencv(bouguet):
     np.testing.assert_allclose(nF(res.F), nF(out[8]), atol=1e-6)
 
 
+def test_free_skew_has_its_sigma(bouguet):
+    # std_skew_left/right: 0 with the skew held (the default), else the covariance's, per camera.
+    obj, il, ir, res = bouguet
+    assert res.std_skew_left == 0 and res.std_skew_right == 0
+    r = stereo_calibrate(obj, il, ir, (640, 480), fix=("k3",), free=("skew",))
+    sd = dict(zip(r.param_names, np.sqrt(np.diag(r.covariance)), strict=True))
+    assert r.converged, r.reason
+    assert r.std_skew_left == pytest.approx(sd["left.skew"]) and r.std_skew_left > 0
+    assert r.std_skew_right == pytest.approx(sd["right.skew"]) and r.std_skew_right > 0
+    assert r.camera_matrix_left[0, 1] != 0 and r.camera_matrix_right[0, 1] != 0
+
+
 def test_fix_intrinsic_keeps_cameras(bouguet):
     obj, il, ir, res = bouguet
     # (fix as a single name, as calibrate_camera takes it: not split into letters)
