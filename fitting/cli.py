@@ -230,6 +230,7 @@ def _run_stereo(args) -> int:
             "dist_coeffs_right": res.dist_coeffs_right.tolist(),
             "std_intrinsics_left": res.std_intrinsics_left.tolist(),
             "std_intrinsics_right": res.std_intrinsics_right.tolist(),
+            "std_skew_left": res.std_skew_left, "std_skew_right": res.std_skew_right,
             "R": res.R.tolist(), "T": res.T.tolist(), "om": res.om.tolist(),
             "std_om": res.std_om.tolist(), "std_T": res.std_T.tolist(), "E": res.E.tolist(),
             "F": res.F.tolist(), "per_view_errors": res.per_view_errors.tolist(),

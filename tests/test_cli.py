@@ -83,7 +83,8 @@ def test_calibrate_stereo_json(capsys):
     assert "k3 =            0  (fixed)" in captured.err and "± 0 " not in captured.err
     g = bouguet_reference()["after_global_stereo_optimisation (7 iterations)"]
     assert np.all(np.abs(np.array(obj["T"]) - g["T_mm"]) <= g["T_pm"])
-    for key in ("camera_matrix_left", "camera_matrix_right", "dist_coeffs_left", "R", "E", "F"):
+    for key in ("camera_matrix_left", "camera_matrix_right", "dist_coeffs_left", "R", "E", "F",
+                "std_skew_left", "std_skew_right"):
         assert key in obj
 
 
