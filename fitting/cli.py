@@ -95,11 +95,15 @@ def _fmt_std(names, values, std, out, fixed=frozenset(), tied=False):
             print(f"  {nm:>6} = {v:12.6g}  ± {s:.3g} (1σ)", file=out)
 
 
+def _fix_free(args) -> dict:
+    """`fix=` and `free=` of the calibration, from the command line."""
+    return dict(fix=tuple(args.fix), free=("skew",) if args.free_skew else ())
+
+
 def _camera_lines(K, D, std, args, out, skew_std=0.0):
     from .calibrate import _layout
 
-    free = ("skew",) if args.free_skew else ()
-    _, _, _, fixed, tied = _layout(args.distortion, tuple(args.fix), free)
+    _, _, _, fixed, tied = _layout(args.distortion, **_fix_free(args))
     names = FISHEYE_STD_NAMES if args.distortion == "fisheye" else STD_NAMES
     vals = [K[0, 0], K[1, 1], K[0, 2], K[1, 2], *D]
     n = 4 + len(D)
@@ -134,7 +138,7 @@ def _run_calibrate(args) -> int:
         return 2
     obj = [board_points(pattern, args.square)] * n
     res = calibrate_camera(obj, det.image_points, det.image_size, distortion=args.distortion,
-                           fix=tuple(args.fix), free=("skew",) if args.free_skew else (),
+                           **_fix_free(args),
                            loss=args.loss, loss_scale=args.loss_scale,
                            reject_outliers=args.reject_outliers)
     fixed = ", ".join(args.fix) if args.fix else "none"
@@ -203,7 +207,7 @@ def _run_stereo(args) -> int:
     ir = [dr.image_points[dr.used.index(b)] for _, b in pairs]
     obj = [board_points(pattern, args.square)] * len(pairs)
     res = stereo_calibrate(obj, il, ir, dl.image_size, distortion=args.distortion,
-                           fix=tuple(args.fix), free=("skew",) if args.free_skew else (),
+                           **_fix_free(args),
                            loss=args.loss, loss_scale=args.loss_scale)
     print(f"rms {res.rms:.4f} px (both cameras); {_status(res.converged, res.reason)}", file=out)
     print("left camera:", file=out)
