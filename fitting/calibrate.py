@@ -255,19 +255,27 @@ def parameter_names(distortion: str) -> tuple[str, ...]:
     return INTRINSIC_NAMES + (FISHEYE_NAMES if model == "fisheye" else OPENCV_NAMES[:nd])
 
 
-def names_tuple(names) -> tuple:
+def names_tuple(names, arg: str = "fix") -> tuple:
     """`fix=` / `free=` as a tuple of names: one name may be given as a string."""
-    return (names,) if isinstance(names, str) else tuple(names)
+    if isinstance(names, str):
+        return (names,)
+    try:
+        out = tuple(names)
+    except TypeError:
+        raise TypeError(f"{arg}= must be a parameter name or a sequence of names, got "
+                        f"{names!r}") from None
+    for name in out:
+        if not isinstance(name, str):
+            raise TypeError(f"{arg}= must hold parameter names (strings), got {name!r}")
+    return out
 
 
 def _layout(distortion: str, fix, free):
     """The model, its parameter names, the 0/1 mask of the free ones, the fixed names and whether
     the aspect ratio is tied (cached: every calibration asks, with few distinct settings)."""
-    fix, free = names_tuple(fix), names_tuple(free)
-    try:
-        hash((distortion, fix, free))
-    except TypeError:  # unhashable names: the checks name them
-        return _layout_checked(distortion, fix, free)
+    fix, free = names_tuple(fix), names_tuple(free, "free")
+    if not isinstance(distortion, str):
+        raise TypeError(f"distortion must be one of {tuple(DISTORTIONS)}, got {distortion!r}")
     model, names, mask, fixed, tie = _layout_cached(distortion, fix, free)
     return model, names, mask.copy(), fixed, tie
 
@@ -287,6 +295,8 @@ def _layout_checked(distortion: str, fix, free):
         if f != "skew":
             raise ValueError(f"free= only accepts 'skew' (everything else is free unless fixed), "
                              f"got {f!r}")
+        if f in fix:
+            raise ValueError("'skew' is in both fix= and free=: choose one")
     valid = set(INTRINSIC_NAMES) | set(OPENCV_NAMES) | set(FISHEYE_NAMES) | set(FIX_GROUPS) | {
         "aspect_ratio", "distortion"}
     fixed = set()
@@ -384,6 +394,43 @@ def check_views(object_points, image_points, name="image_points"):
         if no < 4:
             raise ValueError(f"view {i}: {no} points; each view needs at least 4")
     return obj, img
+
+
+def _is_number(x) -> bool:
+    """A real number (not a bool, not a string)."""
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_))
+
+
+def check_loss(loss, loss_scale):
+    if loss not in LOSSES:
+        raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
+    if not (_is_number(loss_scale) and np.isfinite(loss_scale) and loss_scale > 0):
+        raise ValueError(f"loss_scale must be a positive number of pixels, got {loss_scale!r}")
+
+
+FAR_OUTSIDE = 100.0  # image points further than this many image sizes from the image are an error
+NEAR_ORIGIN = 0.01  # ... and so are image points all within this fraction of the image size of (0, 0)
+
+
+def check_in_image(img, size, name="image_points"):
+    """Image points far outside the image (`FAR_OUTSIDE` image sizes) are not detections: wrong units,
+    or the wrong `image_size`."""
+    limit = FAR_OUTSIDE * max(size)
+    views = [img] if isinstance(img, np.ndarray) else img
+    largest = max(float(np.max(np.abs(v))) for v in views)
+    if largest < NEAR_ORIGIN * max(size):
+        raise ValueError(
+            f"every image point lies within {largest:.3g} px of the origin of a {size[0]} x "
+            f"{size[1]} image: is image_size (width, height) in pixels, as the corners are?")
+    if largest <= limit:
+        return
+    for i, p in enumerate(img):
+        far = np.flatnonzero(np.max(np.abs(p), axis=1) > limit)
+        if far.size:
+            raise ValueError(
+                f"{name}[{i}] has points far outside the {size[0]} x {size[1]} image (at "
+                f"{np.abs(p[far[0]]).max():.3g} px, points {far.tolist()[:10]}): are the "
+                "corners in pixels, and image_size (width, height)?")
 
 
 def view_counts(obj) -> list[int]:
@@ -492,6 +539,12 @@ def _schur_parts(U, V, W, mask):
     eigenvectors (ascending; `_schur_cov` inverts `Sn` with them)."""
     i = np.flatnonzero(mask)
     ix = (i[:, None], i)  # the free rows and columns (cheaper than np.ix_)
+    if not (np.isfinite(U).all() and np.isfinite(V).all() and np.isfinite(W).all()):
+        # The solver stopped at a start it could not evaluate: nothing to invert (its stop
+        # reason says so; LAPACK would raise on NaN).
+        k = i.size
+        return (np.full(V.shape, np.nan), np.full((k, k), np.nan), np.ones(k), ix,
+                (np.full(max(k, 1), np.nan), np.full((k, k), np.nan)))
     Vinv = np.linalg.inv(V)
     S = U - (W @ Vinv @ np.swapaxes(W, 1, 2)).sum(0)  # (matmul: 10x faster than a 3-way einsum)
     Sf = S[ix]
@@ -524,10 +577,33 @@ def damping_negligible(lam, U, V, parts, factor=0.1) -> bool:
     return lam * V.shape[-1] * float((diagonal(V) * diagonal(Vinv)).max()) <= factor
 
 
+def verdict(sol, rcond, dof):
+    """`(converged, reason)` of a calibration from the solver's stop and the normal equations'
+    conditioning `rcond` (`_schur_cov`; NaN where they are not finite)."""
+    stop = int(sol.stop)
+    if stop == lm.NONFINITE:
+        return False, (lm.stop_message(stop) + ": the initial guess projects points behind the "
+                       "camera or outside the model's domain; check that image_size is (width, "
+                       "height) and any camera_matrix / dist_coeffs given")
+    if not (np.isfinite(sol.shared).all() and np.isfinite(sol.views).all()):
+        return False, "not converged: the solution is not finite"
+    if dof <= 0:
+        return False, "not determined: no degrees of freedom left for the noise estimate"
+    if not rcond >= 1e-14:  # (NaN included)
+        what = (f"singular (rcond {rcond:.2g})" if rcond >= 0 else
+                f"not positive definite at the solution (smallest scaled eigenvalue ratio "
+                f"{rcond:.2g}: rounding swamps them)")
+        return False, (f"not determined: the normal equations are {what}; the views do not "
+                       "constrain every free parameter (tilt the board more, add views, or fix "
+                       "parameters), or the solver stopped far from a minimum (wrong corners, a "
+                       "poor initial camera_matrix)")
+    return stop in lm.CONVERGED_CODES, lm.stop_message(stop)
+
+
 def _schur_cov(U, V, W, mask, s2, parts=None):
     """sigma^2 S^-1 on the free shared parameters, S the Schur complement of the pose blocks."""
     Vinv, Sn, d, ix, (ev, Q) = _schur_parts(U, V, W, mask) if parts is None else parts
-    rcond = ev[0] / ev[-1] if ev[-1] > 0 else 0.0
+    rcond = ev[0] / ev[-1] if ev[-1] > 0 else (0.0 if np.isfinite(ev[-1]) else np.nan)
     cov = np.zeros_like(U)
     if rcond > 0:  # Sn^-1 = Q diag(1 / ev) Q^T (one LAPACK call for the eigenvalues and the inverse)
         cov[ix] = (Q * (s2 / ev)) @ Q.T / np.outer(d, d)
@@ -593,19 +669,17 @@ def _initial_shared(model: CameraModel, tie, fixed, obj, img, X, uv, w, image_si
         xy = pad_views([np.c_[p, np.zeros(len(p))] for p in xy], img)[0][..., :2]
         plane_T = np.stack(plane_T)
     if camera_matrix is not None:
-        K0 = np.asarray(camera_matrix, float).reshape(3, 3)
-        if not (np.all(np.isfinite(K0)) and K0[0, 0] > 0 and K0[1, 1] > 0):
-            raise ValueError(f"camera_matrix must be finite with positive focal lengths, got {K0}")
-        if not np.linalg.det(K0):
-            raise ValueError(f"camera_matrix is singular (its last row should be [0, 0, 1]): {K0}")
+        K0 = _camera_matrix_guess(camera_matrix)
         mode = "given"
         cfg = dict(K=K0, fisheye=model.model == "fisheye", check_tilt=not {"fx", "fy"} <= fixed)
     elif model.model == "fisheye":
         mode = "fisheye"
         cfg = dict(check_tilt=not {"fx", "fy"} <= fixed)
     else:
-        if {"fx", "fy"} <= fixed:
-            raise ValueError("fixing the focal length needs an initial camera_matrix")
+        if "fx" in fixed or ("fy" in fixed and not tie):  # (a tied fy holds fy / fx = 1)
+            held = " and ".join(x for x in ("fx", "fy") if x in fixed)
+            raise ValueError(f"fixing {held} needs an initial camera_matrix (without one it would "
+                             "be held at the rough closed-form estimate)")
         mode = "zhang"
         cfg = dict(skew="skew" not in fixed, fixed_pp=bool({"cx", "cy"} & fixed),
                    aspect_ratio=1.0 if tie else None)
@@ -616,12 +690,50 @@ def _initial_shared(model: CameraModel, tie, fixed, obj, img, X, uv, w, image_si
     a0[2], a0[3] = K0[0, 2], K0[1, 2]
     a0[4] = 0.0 if "skew" in fixed and camera_matrix is None else K0[0, 1]
     if dist_coeffs is not None:
-        D = np.asarray(dist_coeffs, float).reshape(-1)
-        if not np.all(np.isfinite(D)):
-            raise ValueError(f"dist_coeffs contains non-finite values: {D}")
-        k = min(len(D), model.nd)
-        a0[5:5 + k] = D[:k]
+        D = dist_coeffs_guess(dist_coeffs, model)
+        a0[5:5 + len(D)] = D
     return a0, poses, K0, method
+
+
+def _camera_matrix_guess(camera_matrix) -> np.ndarray:
+    """A given initial `camera_matrix`, checked: 3 x 3, finite, `[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`
+    with focal lengths of at least one pixel."""
+    try:
+        K0 = np.array(camera_matrix, dtype=float)
+    except (TypeError, ValueError) as e:
+        raise TypeError(f"camera_matrix must be a 3 x 3 array of numbers, got {camera_matrix!r}") from e
+    if K0.size != 9:
+        raise ValueError(f"camera_matrix must be 3 x 3, got shape {K0.shape}")
+    K0 = K0.reshape(3, 3)
+    if not np.all(np.isfinite(K0)):
+        raise ValueError(f"camera_matrix must be finite, got {K0.tolist()}")
+    if K0[1, 0] != 0 or K0[2, 0] != 0 or K0[2, 1] != 0 or K0[2, 2] != 1:
+        raise ValueError("camera_matrix must be [[fx, skew, cx], [0, fy, cy], [0, 0, 1]], got "
+                         f"{K0.tolist()}")
+    if not (K0[0, 0] >= 1 and K0[1, 1] >= 1):
+        raise ValueError(f"camera_matrix must have focal lengths of at least 1 pixel, got fx = "
+                         f"{K0[0, 0]:g}, fy = {K0[1, 1]:g}")
+    return K0
+
+
+def dist_coeffs_guess(dist_coeffs, model: CameraModel) -> np.ndarray:
+    """A given initial `dist_coeffs` as the model's coefficients: OpenCV's counts (0, 4, 5, 8, 12
+    or 14; fisheye: 4), zero-padded to the model's; coefficients the model does not have must be 0."""
+    try:
+        D = np.array(dist_coeffs, dtype=float).reshape(-1)
+    except (TypeError, ValueError) as e:
+        raise TypeError(f"dist_coeffs must be an array of numbers, got {dist_coeffs!r}") from e
+    counts = (0, 4) if model.model == "fisheye" else (0, 4, 5, 8, 12, 14)
+    if D.size not in counts:
+        raise ValueError(f"dist_coeffs has {D.size} coefficients; {model.model} distortion takes "
+                         f"{' or '.join(map(str, counts[1:]))}")
+    if not np.all(np.isfinite(D)):
+        raise ValueError(f"dist_coeffs contains non-finite values: {D.tolist()}")
+    if np.any(D[model.nd:]):
+        raise ValueError(f"dist_coeffs has {D.size} coefficients but the model has {model.nd}; the "
+                         f"extra ones are not zero ({D[model.nd:].tolist()}): choose the distortion "
+                         "model that has them")
+    return D[:model.nd]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -677,15 +789,13 @@ def calibrate_camera(
     `fitting.zhang.DegenerateViewsError`) for bad or insufficient input; a solution the data do not
     determine is returned with `converged=False` and the reason.
     """
-    if loss not in LOSSES:
-        raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
-    if not (np.isfinite(loss_scale) and loss_scale > 0):
-        raise ValueError(f"loss_scale must be a positive number of pixels, got {loss_scale}")
-    if reject_outliers is not None and not reject_outliers > 0:
-        raise ValueError(f"reject_outliers must be a positive multiple of sigma, got "
-                         f"{reject_outliers}")
+    check_loss(loss, loss_scale)
+    if reject_outliers is not None and not (_is_number(reject_outliers) and reject_outliers > 0):
+        raise ValueError(f"reject_outliers must be a positive multiple of sigma (3 is usual), got "
+                         f"{reject_outliers!r}")
     size = _image_size(image_size)
     obj, img = check_views(object_points, image_points)
+    check_in_image(img, size)
     model, names, mask, fixed, tie = _layout(distortion, fix, free)
     counts = view_counts(obj)
     n_points = sum(counts)
@@ -719,8 +829,9 @@ def calibrate_camera(
             if few.size:  # its pose would be undetermined (a singular block), not a clear result
                 raise ValueError(
                     f"view(s) {few.tolist()}: fewer than 4 corners left after rejecting the "
-                    f"outliers beyond {reject_outliers} sigma: the view does not fit the others "
-                    "(wrong corner order, another board, a bad detection); remove it")
+                    f"outliers beyond {reject_outliers} sigma: either the threshold is too small "
+                    "for the noise (3 is usual), or the view does not fit the others (wrong corner "
+                    "order, another board, a bad detection) and should be removed")
             rejected += [(int(i), int(j)) for i, j in zip(*np.nonzero(out))]
             sol = solve(sol.shared, sol.views, w)
         rejected.sort()
@@ -774,23 +885,11 @@ def _mono_result(model, tie, names, mask, sol, w, counts, size, distortion, loss
     dof = 2 * n_used - n_par
     s2 = wsq / dof if dof > 0 else np.nan
     U, V, W = (np.asarray(x) for x in (sol.U, sol.V, sol.W))
-    converged = int(sol.stop) in lm.CONVERGED_CODES
-    reason = lm.stop_message(sol.stop)
     cov, rcond, Vinv = _schur_cov(U, V, W, mask, s2 if np.isfinite(s2) else 0.0, parts)
-    if rcond < 1e-14:
-        converged = False
-        reason = ("not determined: the normal equations are singular (rcond "
-                  f"{rcond:.2g}); the views do not constrain every free parameter - tilt the board "
-                  "more, add views, or fix parameters")
-    if dof <= 0:
-        converged = False
-        reason = "not determined: no degrees of freedom left for the noise estimate"
+    converged, reason = verdict(sol, rcond, dof)
     std_a = np.sqrt(np.clip(np.diag(cov), 0, None))
     if tie:
         std_a[1] = a[1] * std_a[0]
-    if not (np.isfinite(a).all() and np.isfinite(poses).all()):
-        converged = False
-        reason = "not converged: the solution is not finite"
     # Per-view pose sigmas: diag of sigma^2 (V_i^-1 + V_i^-1 W_i^T S^-1 W_i V_i^-1).
     cov_p = pose_covariance(Vinv, W, mask, cov, s2)
     std_ext = np.sqrt(np.clip(np.diagonal(cov_p, axis1=1, axis2=2), 0, None))

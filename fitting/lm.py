@@ -593,10 +593,13 @@ def structured_lm(
     """
     if loss not in LOSSES:
         raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
-    if int(max_iter) < 0:
-        raise ValueError(f"max_iter must be >= 0, got {max_iter}")
-    if not (np.isfinite(sigma_tol) and sigma_tol >= 0):
-        raise ValueError(f"sigma_tol must be a finite number >= 0, got {sigma_tol}")
+    if not (isinstance(max_iter, (int, np.integer)) and not isinstance(max_iter, bool)
+            and max_iter >= 0):
+        raise ValueError(f"max_iter must be an integer >= 0, got {max_iter!r}")
+    for name, tol in (("xtol", xtol), ("ftol", ftol), ("gtol", gtol), ("sigma_tol", sigma_tol)):
+        if not (isinstance(tol, (int, float, np.integer, np.floating)) and np.isfinite(tol)
+                and tol >= 0):
+            raise ValueError(f"{name} must be a finite number >= 0, got {tol!r}")
     shared0 = np.asarray(shared0, np.float64)
     # The points that count (sigma_tol's degrees of freedom); a float, so that a new count does
     # not compile the solver again.

@@ -34,8 +34,12 @@ from .calibrate import (
     rotate,
     settle_sigma_tol,
     std_opencv_order,
+    verdict,
     view_counts,
 )
+
+# A baseline below this fraction of the target's distance is zero (the same images given twice).
+BASELINE_MIN = 1e-6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -242,14 +246,14 @@ def stereo_calibrate(
     s2 = wsq / dof if dof > 0 else 0.0
     cov, rcond, Vinv = _schur_cov(sol.U, sol.V, sol.W, full_mask, s2, parts)
     std = np.sqrt(np.clip(np.diag(cov), 0, None))
-    converged = int(sol.stop) in lm.CONVERGED_CODES
-    reason = lm.stop_message(sol.stop)
-    if rcond < 1e-14 or dof <= 0:
+    converged, reason = verdict(sol, rcond, dof)
+    baseline, distance = float(np.linalg.norm(a[2 * n + 3:])), float(
+        np.median(np.linalg.norm(sol.views[:, 3:], axis=1)))
+    if converged and not baseline > BASELINE_MIN * distance:
         converged = False
-        reason = (f"not determined: the normal equations are singular (rcond {rcond:.2g}); the views "
-                  "do not constrain every free parameter")
-    if not np.all(np.isfinite(a)):
-        converged, reason = False, "not converged: the solution is not finite"
+        reason = (f"not determined: the rig's baseline is zero (|T| = {baseline:.3g} against a "
+                  f"target distance of {distance:.3g}): the two cameras see the board from the same "
+                  "place, so R, T, E and F are not defined (the same images given twice?)")
     std_l, std_r = std[:n].copy(), std[n:2 * n].copy()
     if tie:
         std_l[1], std_r[1] = a[1] * std_l[0], a[n + 1] * std_r[0]

@@ -47,6 +47,13 @@ class DegenerateViewsError(ValueError):
 # Targets
 
 
+# A target is planar when its out-of-plane spread is below this fraction of its in-plane spread (the
+# singular values of the centred points): rounding (float32 coordinates, a CAD model in microns) is far
+# below it, and a target this flat only perturbs the closed form's start (the refinement uses the
+# points as given).
+PLANAR_TOL = 1e-3
+
+
 def plane_frames(object_points) -> tuple:
     """Per view, the 2-D coordinates of the (planar) target points and the plane-to-object pose.
 
@@ -70,11 +77,11 @@ def plane_frames(object_points) -> tuple:
         flat = False
         c = X.mean(0)
         _, s, Vt = np.linalg.svd(X - c)
-        if s[2] > 1e-9 * max(s[0], 1e-300):
+        if s[2] > PLANAR_TOL * max(s[0], 1e-300):
             raise ValueError(
                 f"view {i}: the object points are not planar (out-of-plane spread {s[2]:.3g} vs "
-                f"{s[0]:.3g}); a closed-form initialisation needs a planar target, pass an initial "
-                "camera_matrix for a 3-D target")
+                f"{s[0]:.3g} in the plane); calibration needs a planar target (a chessboard): "
+                "3-D targets are not supported")
         R = Vt.copy()
         if np.linalg.det(R) < 0:
             R[2] *= -1
@@ -407,6 +414,33 @@ def poses_from_homographies(K, H, plane_T=None) -> np.ndarray:
 # The whole initialisation
 
 
+def _closed_form_fallback(error, H, image_size, centre, skew, fixed_pp, aspect_ratio):
+    """The closed form with the principal point at the image centre (OpenCV's initialisation) where
+    the full one failed on these views; else `error` again, naming the views whose removal would let
+    the full closed form succeed, if any (a bad detection among good views)."""
+    if _check_constraints(len(H), skew, None, aspect_ratio) and not (skew or fixed_pp):
+        try:
+            return intrinsics_from_homographies(H, image_size, principal_point=centre,
+                                                aspect_ratio=aspect_ratio)
+        except DegenerateViewsError:
+            pass
+    suspects = []
+    if len(H) >= 3:
+        for i in range(len(H)):
+            try:
+                intrinsics_from_homographies(np.delete(H, i, axis=0), image_size, skew=skew,
+                                             principal_point=centre if fixed_pp else None,
+                                             aspect_ratio=aspect_ratio)
+            except DegenerateViewsError:
+                continue
+            suspects.append(i)
+    if 0 < len(suspects) <= max(1, len(H) // 4):
+        raise DegenerateViewsError(
+            f"{error} (without view(s) {suspects} it would succeed: check those views' corners, or "
+            "remove them)") from error
+    raise error
+
+
 class InitialGuess(NamedTuple):
     K: np.ndarray  # (3, 3) initial camera matrix
     poses: np.ndarray  # (V, 6) initial [rvec, tvec]
@@ -448,9 +482,14 @@ def initial_guess(mode: str, plane_xy, image_points, weights, image_size, *, K=N
     if mode == "zhang":
         w, h = image_size
         centre = ((w - 1) / 2, (h - 1) / 2)
-        K = intrinsics_from_homographies(H, image_size, skew=skew,
-                                         principal_point=centre if fixed_pp else None,
-                                         aspect_ratio=aspect_ratio)
+        try:
+            K = intrinsics_from_homographies(H, image_size, skew=skew,
+                                             principal_point=centre if fixed_pp else None,
+                                             aspect_ratio=aspect_ratio)
+        except DegenerateViewsError as error:
+            K = _closed_form_fallback(error, H, image_size, centre, skew, fixed_pp, aspect_ratio)
+            method = "Zhang closed form (principal point at the centre)"
+            fixed_pp = True  # (K's principal point is the centre: set it exactly below)
         if fixed_pp:
             K[0, 2], K[1, 2] = centre  # exactly, not through the normalisation round trip
         elif not (0 <= K[0, 2] <= w and 0 <= K[1, 2] <= h):

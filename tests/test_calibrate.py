@@ -358,6 +358,80 @@ def test_bad_input():
         calibrate_camera(obj5[:4] + [row[0][4]], img5[:4] + [row[1][4]], SIZE)
 
 
+def test_bad_options_and_guesses_are_named(views):
+    # Each of these once gave numpy's or Python's own error (or was taken silently); each must name
+    # the argument and the problem.
+    obj, img = views
+    K = K_TRUE.copy()
+    cases = [
+        (dict(fix=None), TypeError, "fix= must be"),
+        (dict(fix=[["k1"]]), TypeError, "parameter names"),
+        (dict(free=("skew",), fix=("skew",)), ValueError, "both fix= and free="),
+        (dict(loss="huber", loss_scale="1"), ValueError, "loss_scale"),
+        (dict(reject_outliers=True), ValueError, "reject_outliers"),
+        (dict(reject_outliers="3"), ValueError, "reject_outliers"),
+        (dict(max_iter=1.5), ValueError, "max_iter must be an integer"),
+        (dict(xtol=-1.0), ValueError, "xtol"),
+        (dict(ftol=np.nan), ValueError, "ftol"),
+        (dict(camera_matrix=K[:2]), ValueError, "3 x 3"),
+        (dict(camera_matrix=np.r_[K[:2], [[1.0, 0.0, 1.0]]]), ValueError, r"\[0, 0, 1\]"),
+        (dict(camera_matrix=np.diag([1e-6, 1e-6, 1.0])), ValueError, "at least 1 pixel"),
+        # Held at the closed form's rough guess (5 % off), reported as converged, before.
+        (dict(fix=("fx",)), ValueError, "fixing fx needs an initial camera_matrix"),
+        (dict(fix=("fy",)), ValueError, "fixing fy needs an initial camera_matrix"),
+        # Padded or cut to the model's count without a word, before (OpenCV raises).
+        (dict(camera_matrix=K, dist_coeffs=[0.1, 0.0, 0.0]), ValueError, "3 coefficients"),
+        (dict(camera_matrix=K, dist_coeffs=np.r_[np.zeros(5), 0.1, 0, 0]), ValueError,
+         "extra ones are not zero"),
+    ]
+    for kw, error, match in cases:
+        with pytest.raises(error, match=match):
+            calibrate_camera(obj, img, SIZE, **kw)
+    far = [p.copy() for p in img]
+    far[3][2, 1] = 1e30  # overflowed in the normalisation and read as "collinear" before
+    with pytest.raises(ValueError, match=r"image_points\[3\] has points far outside"):
+        calibrate_camera(obj, far, SIZE)
+    with pytest.raises(ValueError, match="within .* px of the origin"):
+        calibrate_camera(obj, img, (10**9, 10**9))  # read as "tilt the board" before
+    # Coefficients the model does not have may be given as 0 (an 8-coefficient guess, say).
+    res = calibrate_camera(obj, img, SIZE, camera_matrix=K, dist_coeffs=np.zeros(8))
+    assert res.converged and len(res.dist_coeffs) == 5
+    # A start the solver cannot evaluate (a guess with skew 1e4 puts points behind the camera): a
+    # result flagged not converged that says what to check, not LAPACK's LinAlgError on NaN.
+    Ks = K.copy()
+    Ks[0, 1] = 1e4
+    res = calibrate_camera(obj, img, SIZE, camera_matrix=Ks)
+    assert not res.converged and "image_size is (width, height)" in res.reason
+    assert np.isnan(res.rms)
+    # A too-small rejection threshold is named as a possible cause, not only the views.
+    with pytest.raises(ValueError, match="threshold is too small"):
+        calibrate_camera(obj, img, SIZE, reject_outliers=1.0)
+
+
+def test_nearly_planar_targets_and_one_bad_view(views):
+    obj, img = views
+    ref = calibrate_camera(obj, img, SIZE)
+    # A tilted planar target in float32 (OpenCV's type) or rounded to microns: planar within
+    # rounding, rejected as "not planar" before.
+    R = cv2.Rodrigues(np.array([0.3, -0.2, 0.1]))[0]
+    for tilt in (lambda o: (o @ R.T + 10.0).astype(np.float32), lambda o: np.round(o @ R.T + 10, 3)):
+        res = calibrate_camera([tilt(o) for o in obj], img, SIZE)
+        assert res.converged
+        # (the rounding moves the minimum by well under a percent of a sigma)
+        dK = (res.camera_matrix - ref.camera_matrix)[[0, 1, 0, 1], [0, 1, 2, 2]]
+        assert np.all(np.abs(dK) < 0.02 * ref.std_intrinsics[:4]), dK / ref.std_intrinsics[:4]
+    bumpy = [o.copy() for o in obj]
+    bumpy[0][:, 2] = np.random.default_rng(0).uniform(-20, 20, len(bumpy[0]))
+    with pytest.raises(ValueError, match="view 0: the object points are not planar.*not supported"):
+        calibrate_camera(bumpy, img, SIZE)
+    # One view whose corners are a row of the board and one more corner (a bad detection) among
+    # good ones: the closed form fails, and the error names the view.
+    o, i = list(obj), list(img)
+    o[N_VIEWS - 1], i[N_VIEWS - 1] = obj[-1][:10], img[-1][:10]
+    with pytest.raises(DegenerateViewsError, match=rf"without view\(s\) \[{N_VIEWS - 1}\]"):
+        calibrate_camera(o, i, SIZE)
+
+
 def test_start_behind_the_camera_is_non_finite():
     # A start with the board behind the camera: the residuals are NaN (as the projection gives them),
     # the solver reports a non-finite start, and nothing is silently finite.

@@ -78,3 +78,12 @@ def test_fix_intrinsic_keeps_cameras(bouguet):
         stereo_calibrate(obj, il, ir, (640, 480), fix_intrinsic=True)
     with pytest.raises(ValueError, match="views"):
         stereo_calibrate(obj, il, ir[:-1], (640, 480))
+
+
+def test_zero_baseline_is_not_a_rig(bouguet):
+    # The same images given for both cameras: the rig's T comes out ~1e-7 mm and F is noise scaled
+    # by its near-zero F[2, 2]. Flagged, not converged (OpenCV returns T ~ 1e-5 without a word).
+    obj, il, _, _ = bouguet
+    res = stereo_calibrate(obj, il, il, (640, 480), fix=("k3",))
+    assert not res.converged and "baseline is zero" in res.reason
+    assert np.linalg.norm(res.T) < 1e-3
