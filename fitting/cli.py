@@ -41,18 +41,24 @@ def _enable_cache():
 
 
 def _common(p: argparse.ArgumentParser):
+    from .calibrate import DISTORTIONS, FIX_GROUPS, LOSSES, OPENCV_NAMES
+
     p.add_argument("--pattern", required=True, help="inner corners WxH, e.g. 9x6")
     p.add_argument("--square", required=True, type=float, help="square size (sets the units of T)")
     p.add_argument("--window", type=int, default=5,
-                   help="cornerSubPix half window in px (Bouguet's wintx; default 5)")
-    p.add_argument("--distortion", default="opencv5",
-                   choices=["none", "opencv4", "opencv5", "opencv8", "opencv12", "opencv14",
-                            "fisheye"])
+                   help="cornerSubPix half window in px (Bouguet's wintx; default 5; 0: none)")
+    p.add_argument("--distortion", default="opencv5", choices=list(DISTORTIONS),
+                   help="lens model (default opencv5: k1 k2 p1 p2 k3)")
+    names = ["cx", "cy", "aspect_ratio", *FIX_GROUPS, "distortion", *OPENCV_NAMES]
+    names.remove("focal_length")  # (the command line gives no initial camera matrix to hold)
     p.add_argument("--fix", nargs="+", default=[], metavar="NAME",
-                   help="parameters held fixed: k3, tangential, principal_point, aspect_ratio, ...")
+                   help="parameters held fixed (at 0, the image centre or an aspect ratio of 1): "
+                   + ", ".join(names))
     p.add_argument("--free-skew", action="store_true", help="estimate the skew K[0,1]")
-    p.add_argument("--loss", default="l2", choices=["l2", "huber", "cauchy", "soft_l1", "arctan"])
-    p.add_argument("--loss-scale", type=float, default=1.0, help="robust loss scale (px)")
+    p.add_argument("--loss", default="l2", choices=list(LOSSES),
+                   help="l2 (default, OpenCV's) or a robust loss on each corner's error")
+    p.add_argument("--loss-scale", type=float, default=1.0,
+                   help="robust loss scale in px (default 1)")
     p.add_argument("-o", "--output", help="write OpenCV FileStorage YAML here")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
@@ -73,6 +79,44 @@ def _add_stereo(p: argparse.ArgumentParser):
     _common(p)
 
 
+def _check_args(args) -> tuple[int, int]:
+    """The command line's mistakes, before any image is read: the pattern, the square, the window,
+    the fixed names, the output files and the plot extra. Returns the pattern."""
+    from .calibrate import FIX_GROUPS, _layout
+    from .corners import parse_pattern
+
+    pattern = parse_pattern(args.pattern)
+    if not (np.isfinite(args.square) and args.square > 0):
+        raise ValueError(f"--square must be a positive size, got {args.square}")
+    if args.window < 0:
+        raise ValueError(f"--window must be >= 0 (0: no sub-pixel refinement), got {args.window}")
+    _, names, _, fixed, tied = _layout(args.distortion, **_fix_free(args))
+    if "fx" in fixed or ("fy" in fixed and not tied):
+        raise ValueError("--fix cannot hold the focal length (fx, fy, focal_length): the command "
+                         "line gives no initial camera matrix; --fix aspect_ratio holds fy / fx")
+    for name in args.fix:
+        if name not in ("aspect_ratio", "distortion") and not set(FIX_GROUPS.get(name, (name,))) & set(
+                names):
+            print(f"note: the {args.distortion} model has no {name}: --fix {name} changes nothing",
+                  file=sys.stderr)
+    plot = getattr(args, "plot", None)
+    if args.output and (os.path.isdir(args.output) or args.output.endswith(os.sep)):
+        raise ValueError(f"-o {args.output} is a folder: give a file name (camera.yaml)")
+    for path in (args.output, plot):
+        if path and not os.path.isdir(path) and not path.endswith(os.sep):
+            folder = os.path.dirname(os.path.abspath(path))
+            if not (os.path.isdir(folder) and os.access(folder, os.W_OK)):
+                raise ValueError(f"cannot write {path}: {folder} is not a writable folder")
+    if plot:
+        from .plots import _pyplot
+
+        try:
+            _pyplot()
+        except ImportError as e:  # before the work, not after it
+            raise ValueError(f"--plot: {e}") from e
+    return pattern
+
+
 def _detect(images, args, out):
     from .corners import find_chessboard_corners
 
@@ -81,6 +125,14 @@ def _detect(images, args, out):
     for path, why in det.skipped:
         print(f"  skipped {path}: {why}", file=out)
     return det
+
+
+def _nothing_found(det) -> str:
+    from .corners import UNREADABLE
+
+    if all(why == UNREADABLE for _, why in det.skipped):
+        return f"none of the {len(det.skipped)} files could be read as an image"
+    return "no board found in any image (check --pattern: inner corners, WxH)"
 
 
 def _fmt_std(names, values, std, out, fixed=frozenset(), tied=False):
@@ -124,17 +176,17 @@ def _status(converged: bool, reason: str) -> str:
 
 def _run_calibrate(args) -> int:
     from .calibrate import calibrate_camera
-    from .corners import board_points, parse_pattern
+    from .corners import board_points
 
     out = sys.stderr if args.json else sys.stdout
-    pattern = parse_pattern(args.pattern)
+    pattern = _check_args(args)
     det = _detect(args.images, args, out)
     n = len(det.used)
-    print(f"diffcam calibrate: {n} of {n + len(det.skipped)} images with a {args.pattern} board, "
-          f"image {det.image_size[0]}x{det.image_size[1]}", file=out)
+    size = f", image {det.image_size[0]}x{det.image_size[1]}" if n else ""
+    print(f"diffcam calibrate: {n} of {n + len(det.skipped)} images with a {args.pattern} board"
+          f"{size}", file=out)
     if n == 0:
-        print("error: no board found in any image (check --pattern: inner corners, WxH)",
-              file=sys.stderr)
+        print(f"error: {_nothing_found(det)}", file=sys.stderr)
         return 2
     obj = [board_points(pattern, args.square)] * n
     res = calibrate_camera(obj, det.image_points, det.image_size, distortion=args.distortion,
@@ -182,11 +234,11 @@ def _run_calibrate(args) -> int:
 
 
 def _run_stereo(args) -> int:
-    from .corners import board_points, parse_pattern
+    from .corners import board_points
     from .stereo_calibrate import stereo_calibrate
 
     out = sys.stderr if args.json else sys.stdout
-    pattern = parse_pattern(args.pattern)
+    pattern = _check_args(args)
     from .corners import expand_images
 
     left, right = expand_images(args.left), expand_images(args.right)
@@ -202,6 +254,11 @@ def _run_stereo(args) -> int:
           "board in both images", file=out)
     if len(pairs) == 0:
         print("error: no pair has the board in both images", file=sys.stderr)
+        return 2
+    if dl.image_size != dr.image_size:
+        print(f"error: the left images are {dl.image_size[0]}x{dl.image_size[1]} and the right "
+              f"ones {dr.image_size[0]}x{dr.image_size[1]}: calibrate-stereo takes one image size "
+              "for both cameras", file=sys.stderr)
         return 2
     il = [dl.image_points[dl.used.index(a)] for a, _ in pairs]
     ir = [dr.image_points[dr.used.index(b)] for _, b in pairs]
@@ -239,7 +296,8 @@ def _run_stereo(args) -> int:
             "std_om": res.std_om.tolist(), "std_T": res.std_T.tolist(), "E": res.E.tolist(),
             "F": res.F.tolist(), "per_view_errors": res.per_view_errors.tolist(),
             "image_size": list(dl.image_size), "views_used": [list(p) for p in pairs],
-            "views_skipped": [list(p) for p in skipped],
+            "views_skipped": [list(p) for p in skipped], "distortion": args.distortion,
+            "iterations": res.iterations,
         }
         print(json.dumps(obj))
     return 0 if res.converged else 1

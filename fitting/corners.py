@@ -37,6 +37,15 @@ def parse_pattern(text: str) -> tuple[int, int]:
         w, h = (int(x) for x in text.lower().split("x"))
     except ValueError as e:
         raise ValueError(f"pattern must be WxH inner corners, like 9x6, got {text!r}") from e
+    return check_pattern((w, h))
+
+
+def check_pattern(pattern_size) -> tuple[int, int]:
+    """`(W, H)` inner corners as OpenCV's detector takes them: at least 3 x 3."""
+    w, h = (int(x) for x in pattern_size)
+    if w < 3 or h < 3:
+        raise ValueError(f"the pattern must have at least 3 x 3 inner corners (OpenCV's detector), "
+                         f"got {w}x{h}")
     return w, h
 
 
@@ -90,11 +99,14 @@ def _progress(i, n, name, stream):
     stream.flush()
 
 
+UNREADABLE = "could not read the image"
+
+
 def _load_gray(path):
     import cv2
 
     img = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
-    if img is None:  # GIF and other formats cv2.imread may not read
+    if img is None and path.lower().endswith(".gif"):  # cv2.imread may not read GIF
         cap = cv2.VideoCapture(path)
         ok, frame = cap.read()
         cap.release()
@@ -121,46 +133,49 @@ def find_chessboard_corners(
     - `progress`: print a progress bar on stderr (default: when stderr is a terminal).
     - `detector`: `"sb"` (`findChessboardCornersSB`) or `"classic"` (`findChessboardCorners`).
 
-    **Returns:** `Detections`. Images of a different size than the first used one are skipped.
+    **Returns:** `Detections`. The image size is the one most boards were found at; boards in images
+    of another size are skipped (and listed).
     """
     import cv2
 
     if isinstance(pattern_size, str):
         pattern_size = parse_pattern(pattern_size)
-    pattern_size = tuple(int(x) for x in pattern_size)
+    pattern_size = check_pattern(pattern_size)
+    if not (isinstance(window, (int, np.integer)) and window >= 0):
+        raise ValueError(f"window must be an integer >= 0 (the cornerSubPix half window in px; 0: "
+                         f"no refinement), got {window!r}")
+    if detector not in ("sb", "classic"):
+        raise ValueError(f"detector must be 'sb' or 'classic', got {detector!r}")
     files = expand_images(images)
     stream = sys.stderr if (progress if progress is not None else sys.stderr.isatty()) else None
-    pts, used, skipped = [], [], []
-    size = None
+    found, skipped = [], []  # (path, size, corners) of every complete board
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
     for i, path in enumerate(files):
         _progress(i, len(files), path, stream)
         img = _load_gray(path)
         if img is None:
-            skipped.append((path, "could not read the image"))
+            skipped.append((path, UNREADABLE))
             continue
         hw = (img.shape[1], img.shape[0])
-        if size is not None and hw != size:
-            skipped.append((path, f"image size {hw} differs from {size}"))
-            continue
         if detector == "sb":
             ok, c = cv2.findChessboardCornersSB(img, pattern_size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
         elif detector == "classic":
             ok, c = cv2.findChessboardCorners(
                 img, pattern_size, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
-        else:
-            raise ValueError(f"detector must be 'sb' or 'classic', got {detector!r}")
         if not ok or c is None or len(c) != pattern_size[0] * pattern_size[1]:
             skipped.append((path, "no complete board found"))
             continue
         c = c.astype(np.float32)
         if window > 0:
             c = cv2.cornerSubPix(img, c, (int(window), int(window)), (-1, -1), crit)
-        size = hw
-        pts.append(c.reshape(-1, 2).astype(float))
-        used.append(path)
+        found.append((path, hw, c.reshape(-1, 2).astype(float)))
     _progress(len(files), len(files), "done", stream)
-    if size is None:
-        size = (0, 0)
-    return Detections(image_points=pts, used=used, skipped=skipped, image_size=size,
-                      pattern_size=pattern_size)
+    sizes = [hw for _, hw, _ in found]
+    size = max(sizes, key=sizes.count) if sizes else (0, 0)  # (the first of the most common)
+    skipped += [(path, f"image size {hw} differs from the other images' {size}")
+                for path, hw, _ in found if hw != size]
+    order = {path: i for i, path in enumerate(files)}
+    skipped.sort(key=lambda item: order[item[0]])
+    kept = [(path, c) for path, hw, c in found if hw == size]
+    return Detections(image_points=[c for _, c in kept], used=[p for p, _ in kept], skipped=skipped,
+                      image_size=size, pattern_size=pattern_size)

@@ -17,7 +17,8 @@ def _pyplot():
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError as e:  # pragma: no cover - depends on the environment
-        raise ImportError("plots need matplotlib: pip install 'diffcam[plot]'") from e
+        raise ImportError("plots need matplotlib: pip install matplotlib, or pip install -e "
+                          "'.[plot]' in the diffcam repository") from e
     return plt
 
 

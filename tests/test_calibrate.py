@@ -209,6 +209,20 @@ def test_bouguet_left_right_within_published():
         np.testing.assert_allclose(3 * res.std_intrinsics[:4], pm[:4], rtol=0.35)
 
 
+def test_two_views_start_like_opencv():
+    # Two views give Zhang's closed form (zero skew) exactly as many equations as unknowns, and on
+    # Bouguet's images its conic is not positive definite; OpenCV's start (the principal point at
+    # the centre) is taken then, and the calibration ends where OpenCV's does (it raised before).
+    il = bouguet_corners()[2]
+    obj, img = [board()] * 2, il[:2]
+    res = calibrate_camera(obj, img, (640, 480), fix=("k3",))
+    assert res.converged and "principal point at the centre" in res.init_method
+    rms, K, *_ = cv2.calibrateCamera(f32(obj), f32(img), (640, 480), None, None,
+                                     flags=cv2.CALIB_FIX_K3, criteria=TIGHT)
+    assert abs(res.rms - rms) < 1e-6
+    np.testing.assert_allclose(res.camera_matrix, K, atol=1e-2)
+
+
 def test_zhang1998_published():
     obj, img, ref = zhang_data()
     res = calibrate_camera(obj, img, (640, 480), fix=("k3", "tangential"), free=("skew",))

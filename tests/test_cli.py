@@ -71,6 +71,49 @@ def test_bad_arguments(tmp_path, capsys):
         main(["calibrate", "x.png", "--square", "30"])  # --pattern is required
     assert main([]) == 2
     assert set(COMMANDS) >= {"calibrate", "calibrate-stereo"}
+    # Mistakes on the command line are named before any image is read (they came after the
+    # detection and the solve, or as OpenCV's traceback, before).
+    left = os.path.join(BOUGUET, "left*.jpg")
+    for extra, match in [(["--pattern", "2x6"], "at least 3 x 3"),
+                         (["--square", "0"], "--square must be a positive"),
+                         (["--window", "-3"], "--window must be >= 0"),
+                         (["--fix", "fx"], "cannot hold the focal length"),
+                         (["-o", str(tmp_path)], "is a folder"),
+                         (["-o", str(tmp_path / "no" / "x.yaml")], "not a writable folder")]:
+        args = ["calibrate", left, "--pattern", "9x6", "--square", "30", "--no-progress", *extra]
+        assert main(args) == 2, extra
+        err = capsys.readouterr().err
+        assert match in err and "skipped" not in err, (extra, err)
+    # Files that are not images are not "no board found".
+    for name in ("a.jpg", "b.png"):
+        (tmp_path / name).write_text("not an image")
+    assert main(["calibrate", str(tmp_path), "--pattern", "9x6", "--square", "30",
+                 "--no-progress"]) == 2
+    assert "none of the 2 files could be read as an image" in capsys.readouterr().err
+
+
+def test_image_size_is_the_most_common(tmp_path, capsys):
+    # A thumbnail first in sorted order once set the size and skipped every real image.
+    from fitting.corners import find_chessboard_corners
+
+    files = sorted(p for p in os.listdir(BOUGUET) if p.startswith("left"))[:3]
+    small = cv2.resize(cv2.imread(os.path.join(BOUGUET, files[0])), (320, 240))
+    cv2.imwrite(str(tmp_path / "a_thumb.png"), small)
+    for f in files:
+        os.symlink(os.path.join(BOUGUET, f), tmp_path / f)
+    det = find_chessboard_corners(str(tmp_path), (9, 6), window=7, progress=False)
+    assert det.image_size == (640, 480) and len(det.used) == 3
+    assert [os.path.basename(p) for p, _ in det.skipped] == ["a_thumb.png"]
+    assert "differs" in det.skipped[0][1]
+    # Stereo takes one image size for both cameras: left and right of different sizes are an error.
+    right = tmp_path / "right"
+    right.mkdir()
+    for f in files:
+        img = cv2.imread(os.path.join(BOUGUET, f.replace("left", "right")))
+        cv2.imwrite(str(right / f.replace(".jpg", ".png")), cv2.resize(img, (960, 720)))
+    rc = main(["calibrate-stereo", "--left", *[str(tmp_path / f) for f in files], "--right",
+               str(right), "--pattern", "9x6", "--square", "30", "--no-progress"])
+    assert rc == 2 and "one image size for both cameras" in capsys.readouterr().err
 
 
 def test_calibrate_stereo_json(capsys):
