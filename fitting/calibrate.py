@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 
 import equinox as eqx
 import jax
@@ -404,7 +405,7 @@ def _is_number(x) -> bool:
 def check_loss(loss, loss_scale):
     if loss not in LOSSES:
         raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
-    if not (_is_number(loss_scale) and np.isfinite(loss_scale) and loss_scale > 0):
+    if not (_is_number(loss_scale) and math.isfinite(loss_scale) and loss_scale > 0):
         raise ValueError(f"loss_scale must be a positive number of pixels, got {loss_scale!r}")
 
 
@@ -539,19 +540,16 @@ def _schur_parts(U, V, W, mask):
     eigenvectors (ascending; `_schur_cov` inverts `Sn` with them)."""
     i = np.flatnonzero(mask)
     ix = (i[:, None], i)  # the free rows and columns (cheaper than np.ix_)
-    if not (np.isfinite(U).all() and np.isfinite(V).all() and np.isfinite(W).all()):
-        # The solver stopped at a start it could not evaluate: nothing to invert (its stop
-        # reason says so; LAPACK would raise on NaN).
-        k = i.size
-        return (np.full(V.shape, np.nan), np.full((k, k), np.nan), np.ones(k), ix,
-                (np.full(max(k, 1), np.nan), np.full((k, k), np.nan)))
     Vinv = np.linalg.inv(V)
     S = U - (W @ Vinv @ np.swapaxes(W, 1, 2)).sum(0)  # (matmul: 10x faster than a 3-way einsum)
     Sf = S[ix]
     d = np.sqrt(np.abs(np.diag(Sf)))
     d[d == 0] = 1.0
     Sn = Sf / np.outer(d, d)
-    ev, Q = np.linalg.eigh(Sn) if i.size else (np.ones(1), np.ones((0, 0)))
+    try:
+        ev, Q = np.linalg.eigh(Sn) if i.size else (np.ones(1), np.ones((0, 0)))
+    except np.linalg.LinAlgError:  # NaN: a start the solver could not evaluate (its stop says so)
+        ev, Q = np.full(max(i.size, 1), np.nan), np.full(Sn.shape, np.nan)
     return Vinv, Sn, d, ix, (ev, Q)
 
 

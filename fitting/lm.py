@@ -597,7 +597,7 @@ def structured_lm(
             and max_iter >= 0):
         raise ValueError(f"max_iter must be an integer >= 0, got {max_iter!r}")
     for name, tol in (("xtol", xtol), ("ftol", ftol), ("gtol", gtol), ("sigma_tol", sigma_tol)):
-        if not (isinstance(tol, (int, float, np.integer, np.floating)) and np.isfinite(tol)
+        if not (isinstance(tol, (int, float, np.integer, np.floating)) and math.isfinite(tol)
                 and tol >= 0):
             raise ValueError(f"{name} must be a finite number >= 0, got {tol!r}")
     shared0 = np.asarray(shared0, np.float64)
