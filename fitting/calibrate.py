@@ -409,6 +409,12 @@ def check_loss(loss, loss_scale):
         raise ValueError(f"loss_scale must be a positive number of pixels, got {loss_scale!r}")
 
 
+def check_reject(reject_outliers):
+    if reject_outliers is not None and not (_is_number(reject_outliers) and reject_outliers > 0):
+        raise ValueError(f"reject_outliers must be a positive multiple of sigma (3 is usual), got "
+                         f"{reject_outliers!r}")
+
+
 FAR_OUTSIDE = 100.0  # image points further than this many image sizes from the image are an error
 NEAR_ORIGIN = 0.01  # ... and so are image points all within this fraction of the image size of (0, 0)
 
@@ -788,9 +794,7 @@ def calibrate_camera(
     determine is returned with `converged=False` and the reason.
     """
     check_loss(loss, loss_scale)
-    if reject_outliers is not None and not (_is_number(reject_outliers) and reject_outliers > 0):
-        raise ValueError(f"reject_outliers must be a positive multiple of sigma (3 is usual), got "
-                         f"{reject_outliers!r}")
+    check_reject(reject_outliers)
     size = _image_size(image_size)
     obj, img = check_views(object_points, image_points)
     check_in_image(img, size)
@@ -814,28 +818,43 @@ def calibrate_camera(
     sol = solve(a0, poses0, w)
     rejected: list = []
     if reject_outliers is not None:
-        for _ in range(5):
-            e = sol.residuals
-            en = np.linalg.norm(e, axis=-1)
-            used = w > 0
-            sig = 1.4826 * np.median(np.abs(e[used]))
-            out = used & (en > reject_outliers * max(sig, 1e-12))
-            if not out.any():
+        for _ in range(OUTLIER_ROUNDS):
+            step = reject_step(sol.residuals, w, reject_outliers)
+            if step is None:
                 break
-            w = np.where(out, 0.0, w)
-            few = np.flatnonzero((w > 0).sum(1) < 4)
-            if few.size:  # its pose would be undetermined (a singular block), not a clear result
-                raise ValueError(
-                    f"view(s) {few.tolist()}: fewer than 4 corners left after rejecting the "
-                    f"outliers beyond {reject_outliers} sigma: either the threshold is too small "
-                    "for the noise (3 is usual), or the view does not fit the others (wrong corner "
-                    "order, another board, a bad detection) and should be removed")
+            w, out = step
             rejected += [(int(i), int(j)) for i, j in zip(*np.nonzero(out))]
             sol = solve(sol.shared, sol.views, w)
         rejected.sort()
     sol, parts = settle_sigma_tol(lambda a, p, s, m: solve(a, p, w, s, m), sol, mask, max_iter)
     return _mono_result(model, tie, names, mask, sol, w, counts, size, distortion,
                         loss, loss_scale, rejected, K0, method, parts)
+
+
+OUTLIER_ROUNDS = 5  # reject_outliers: at most this many rounds of rejection and re-solve
+
+
+def reject_step(residuals, w, k, cameras=1):
+    """One round of `reject_outliers`: the weights with the corners whose error norm exceeds `k`
+    robust sigmas (1.4826 * the median absolute coordinate error of the corners in use) set to 0, and
+    the mask of those corners; None when there are none. `residuals (V, P, 2)` and `w (V, P)` may hold
+    `cameras` cameras' corners side by side (a rig's left and right); a view left with fewer than 4
+    corners in a camera is an error (its pose would be undetermined)."""
+    used = w > 0
+    sig = 1.4826 * np.median(np.abs(residuals[used]))
+    out = used & (np.linalg.norm(residuals, axis=-1) > k * max(sig, 1e-12))
+    if not out.any():
+        return None
+    w = np.where(out, 0.0, w)
+    per = w.reshape(len(w), cameras, -1)
+    few = np.flatnonzero(((per > 0).sum(-1) < 4).any(-1))
+    if few.size:
+        raise ValueError(
+            f"view(s) {few.tolist()}: fewer than 4 corners left after rejecting the outliers beyond "
+            f"{k} sigma: either the threshold is too small for the noise (3 is usual), or the view "
+            "does not fit the others (wrong corner order, another board, a bad detection) and should "
+            "be removed")
+    return w, out
 
 
 def _drho_np(s, loss, c):

@@ -59,6 +59,8 @@ def _common(p: argparse.ArgumentParser):
                    help="l2 (default, OpenCV's) or a robust loss on each corner's error")
     p.add_argument("--loss-scale", type=float, default=1.0,
                    help="robust loss scale in px (default 1)")
+    p.add_argument("--reject-outliers", type=float, metavar="K",
+                   help="remove corners beyond K robust sigmas and re-solve (3 is usual)")
     p.add_argument("-o", "--output", help="write OpenCV FileStorage YAML here")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
@@ -67,8 +69,6 @@ def _common(p: argparse.ArgumentParser):
 def _add_calibrate(p: argparse.ArgumentParser):
     p.add_argument("images", nargs="+", help="image files, folders or glob patterns")
     _common(p)
-    p.add_argument("--reject-outliers", type=float, metavar="K",
-                   help="remove corners beyond K robust sigmas and re-solve")
     p.add_argument("--plot", metavar="FILE", help="save residual and per-view RMS plots to this image "
                    "file (PNG unless its name has another extension; needs matplotlib)")
 
@@ -264,9 +264,11 @@ def _run_stereo(args) -> int:
     ir = [dr.image_points[dr.used.index(b)] for _, b in pairs]
     obj = [board_points(pattern, args.square)] * len(pairs)
     res = stereo_calibrate(obj, il, ir, dl.image_size, distortion=args.distortion,
-                           **_fix_free(args),
-                           loss=args.loss, loss_scale=args.loss_scale)
+                           **_fix_free(args), loss=args.loss, loss_scale=args.loss_scale,
+                           reject_outliers=args.reject_outliers)
     print(f"rms {res.rms:.4f} px (both cameras); {_status(res.converged, res.reason)}", file=out)
+    if res.rejected:
+        print(f"rejected {len(res.rejected)} corners as outliers", file=out)
     print("left camera:", file=out)
     _camera_lines(res.camera_matrix_left, res.dist_coeffs_left, res.std_intrinsics_left, args,
                   out, res.std_skew_left)
@@ -297,7 +299,7 @@ def _run_stereo(args) -> int:
             "F": res.F.tolist(), "per_view_errors": res.per_view_errors.tolist(),
             "image_size": list(dl.image_size), "views_used": [list(p) for p in pairs],
             "views_skipped": [list(p) for p in skipped], "distortion": args.distortion,
-            "iterations": res.iterations,
+            "iterations": res.iterations, "rejected": [list(r) for r in res.rejected],
         }
         print(json.dumps(obj))
     return 0 if res.converged else 1

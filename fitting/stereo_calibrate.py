@@ -21,16 +21,19 @@ import numpy as np
 
 from . import lm, zhang
 from .calibrate import (
+    OUTLIER_ROUNDS,
     CameraModel,
     _camera_matrix_from,
     _image_size,
     _layout,
     _schur_cov,
     calibrate_camera,
+    check_reject,
     check_views,
     names_tuple,
     pad_views,
     pose_covariance,
+    reject_step,
     rotate,
     settle_sigma_tol,
     std_opencv_order,
@@ -68,7 +71,9 @@ class StereoCalibrationResult:
     (V x 2: left, right RMS per view, as `cv2.stereoCalibrate`'s perViewErrors); 1-sigma values
     `std_intrinsics_left/right` (OpenCV's 18-entry order), `std_om`, `std_T`, `std_extrinsics`,
     `std_skew_left/right` (0 when the skew is fixed, as by default); `covariance` of the shared
-    block (`param_names` order); `converged`, `reason`, `iterations`.
+    block (`param_names` order); `converged`, `reason`, `iterations`; `residuals_left/right` and
+    `inliers_left/right` per view; `rejected`: `(view, corner, "left" | "right")` removed by
+    outlier rejection.
     """
 
     rms: float
@@ -101,6 +106,9 @@ class StereoCalibrationResult:
     residuals_right: list
     std_skew_left: float = 0.0
     std_skew_right: float = 0.0
+    rejected: list = dataclasses.field(default_factory=list)
+    inliers_left: list = dataclasses.field(default_factory=list)
+    inliers_right: list = dataclasses.field(default_factory=list)
 
     @property
     def model(self) -> str:
@@ -159,6 +167,7 @@ def stereo_calibrate(
     dist_coeffs_right=None,
     loss: str = "l2",
     loss_scale: float = 1.0,
+    reject_outliers: float | None = None,
     max_iter: int = 200,
     xtol: float = 1e-10,
     ftol: float = 1e-12,
@@ -173,6 +182,9 @@ def stereo_calibrate(
       `(N_i, 2)` pixels of the same points in each camera.
     - `image_size`: `(width, height)` (both cameras).
     - `distortion`, `fix`, `free`, `loss`, `loss_scale`: as in `calibrate_camera`, for both cameras.
+    - `reject_outliers`: `k`: as in `calibrate_camera` (each camera's start, then the joint
+      refinement): corners beyond `k` robust sigmas are removed, in the camera where they are off,
+      and the rig re-solved until the set is stable (at most 5 rounds); `rejected` lists them.
     - `fix_intrinsic`: hold both cameras' intrinsics and distortion at the given
       `camera_matrix_left/right`, `dist_coeffs_left/right` (OpenCV's CALIB_FIX_INTRINSIC) and estimate
       the rig only. Otherwise given matrices are initial guesses and everything is refined jointly.
@@ -188,8 +200,10 @@ def stereo_calibrate(
     model, names, mask, fixed, tie = _layout(distortion, fix, free)
     if fix_intrinsic and (camera_matrix_left is None or camera_matrix_right is None):
         raise ValueError("fix_intrinsic=True needs camera_matrix_left and camera_matrix_right")
+    check_reject(reject_outliers)
     kw = dict(distortion=distortion, fix=fix, free=free, loss=loss, loss_scale=loss_scale,
-              max_iter=max_iter, xtol=xtol, ftol=ftol, gtol=gtol, sigma_tol=sigma_tol)
+              reject_outliers=reject_outliers, max_iter=max_iter, xtol=xtol, ftol=ftol, gtol=gtol,
+              sigma_tol=sigma_tol)
     all_fixed = tuple(names)
     if fix_intrinsic:
         kw_fixed = dict(kw, fix=fix + all_fixed, free=())
@@ -228,10 +242,22 @@ def stereo_calibrate(
     solve = lambda a, p, sigma_tol, max_iter=max_iter: lm.structured_lm(
         smodel, a, p, data, w, mask=full_mask, loss=loss, loss_scale=loss_scale, max_iter=max_iter,
         xtol=xtol, ftol=ftol, gtol=gtol, sigma_tol=sigma_tol)
-    sol, parts = settle_sigma_tol(solve, solve(a0, poses0, sigma_tol), full_mask, max_iter)
+    sol = solve(a0, poses0, sigma_tol)
+    P = X.shape[1]
+    rejected: list = []
+    if reject_outliers is not None:
+        for _ in range(OUTLIER_ROUNDS):
+            step = reject_step(sol.residuals, w, reject_outliers, cameras=2)
+            if step is None:
+                break
+            w, out = step  # (the solver's closure reads w)
+            rejected += [(int(i), int(j) % P, ("left", "right")[j // P])
+                         for i, j in zip(*np.nonzero(out))]
+            sol = solve(sol.shared, sol.views, sigma_tol)
+        rejected.sort()
+    sol, parts = settle_sigma_tol(solve, sol, full_mask, max_iter)
     n = model.n
     a = sol.shared
-    P = X.shape[1]
     e = sol.residuals
     used = w > 0
     sq = np.where(used, np.sum(e**2, -1), 0.0)
@@ -278,4 +304,6 @@ def stereo_calibrate(
         reason=reason, iterations=int(sol.iterations), image_size=size, distortion=distortion,
         residuals_left=[e[i, :c] for i, c in enumerate(counts)],
         residuals_right=[e[i, P:P + c] for i, c in enumerate(counts)],
-        std_skew_left=float(std_l[4]), std_skew_right=float(std_r[4]))
+        std_skew_left=float(std_l[4]), std_skew_right=float(std_r[4]), rejected=rejected,
+        inliers_left=[used[i, :c] for i, c in enumerate(counts)],
+        inliers_right=[used[i, P:P + c] for i, c in enumerate(counts)])

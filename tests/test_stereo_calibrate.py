@@ -87,3 +87,23 @@ def test_zero_baseline_is_not_a_rig(bouguet):
     res = stereo_calibrate(obj, il, il, (640, 480), fix=("k3",))
     assert not res.converged and "baseline is zero" in res.reason
     assert np.linalg.norm(res.T) < 1e-3
+
+
+def test_outlier_rejection(bouguet):
+    # 20 corners displaced by 15 px, each in one camera: k-sigma rejection finds every one of them
+    # (in the camera where it is off) and brings T back within a sigma of the clean rig's.
+    obj, il, ir, clean = bouguet
+    rng = np.random.default_rng(3)
+    bad = {"left": [p.copy() for p in il], "right": [p.copy() for p in ir]}
+    truth = set()
+    for _ in range(20):
+        v, j, cam = int(rng.integers(len(il))), int(rng.integers(54)), ("left", "right")[rng.integers(2)]
+        bad[cam][v][j] += rng.choice([-1.0, 1.0], 2) * 15.0
+        truth.add((v, j, cam))
+    res = stereo_calibrate(obj, bad["left"], bad["right"], (640, 480), fix=("k3",),
+                           reject_outliers=3.0)
+    assert res.converged, res.reason
+    assert truth <= set(res.rejected) and len(res.rejected) < 0.1 * 2 * 54 * len(il)
+    assert np.all(np.abs(res.T - clean.T) < clean.std_T)
+    v, j, cam = sorted(truth)[0]
+    assert not (res.inliers_left if cam == "left" else res.inliers_right)[v][j]
