@@ -398,14 +398,18 @@ def check_views(object_points, image_points, name="image_points"):
 
 
 def _is_number(x) -> bool:
-    """A real number (not a bool, not a string)."""
-    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_))
+    """A real number: a Python or numpy scalar, or a 0-d array, not a bool nor a string."""
+    if isinstance(x, (bool, np.bool_)):
+        return False
+    if isinstance(x, (int, float, np.integer, np.floating)):
+        return True
+    return np.ndim(x) == 0 and np.issubdtype(np.asarray(x).dtype, np.number) and not np.iscomplexobj(x)
 
 
 def check_loss(loss, loss_scale):
     if loss not in LOSSES:
         raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
-    if not (_is_number(loss_scale) and math.isfinite(loss_scale) and loss_scale > 0):
+    if not (_is_number(loss_scale) and math.isfinite(float(loss_scale)) and loss_scale > 0):
         raise ValueError(f"loss_scale must be a positive number of pixels, got {loss_scale!r}")
 
 
@@ -593,10 +597,10 @@ def verdict(sol, rcond, dof):
         return False, "not converged: the solution is not finite"
     if dof <= 0:
         return False, "not determined: no degrees of freedom left for the noise estimate"
-    if not rcond >= 1e-14:  # (NaN included)
+    if not rcond >= 1e-14:
         what = (f"singular (rcond {rcond:.2g})" if rcond >= 0 else
                 f"not positive definite at the solution (smallest scaled eigenvalue ratio "
-                f"{rcond:.2g}: rounding swamps them)")
+                f"{rcond:.2g}: rounding swamps them)" if rcond < 0 else "not finite")
         return False, (f"not determined: the normal equations are {what}; the views do not "
                        "constrain every free parameter (tilt the board more, add views, or fix "
                        "parameters), or the solver stopped far from a minimum (wrong corners, a "
@@ -672,6 +676,10 @@ def _initial_shared(model: CameraModel, tie, fixed, obj, img, X, uv, w, image_si
     else:
         xy = pad_views([np.c_[p, np.zeros(len(p))] for p in xy], img)[0][..., :2]
         plane_T = np.stack(plane_T)
+    if camera_matrix is None and ("fx" in fixed or ("fy" in fixed and not tie)):
+        held = "fx" if tie else " and ".join(x for x in ("fx", "fy") if x in fixed)  # (tie: fy / fx)
+        raise ValueError(f"fixing {held} needs an initial camera_matrix (without one it would be "
+                         "held at the rough initial estimate)")
     if camera_matrix is not None:
         K0 = _camera_matrix_guess(camera_matrix)
         mode = "given"
@@ -680,10 +688,6 @@ def _initial_shared(model: CameraModel, tie, fixed, obj, img, X, uv, w, image_si
         mode = "fisheye"
         cfg = dict(check_tilt=not {"fx", "fy"} <= fixed)
     else:
-        if "fx" in fixed or ("fy" in fixed and not tie):  # (a tied fy holds fy / fx = 1)
-            held = " and ".join(x for x in ("fx", "fy") if x in fixed)
-            raise ValueError(f"fixing {held} needs an initial camera_matrix (without one it would "
-                             "be held at the rough closed-form estimate)")
         mode = "zhang"
         cfg = dict(skew="skew" not in fixed, fixed_pp=bool({"cx", "cy"} & fixed),
                    aspect_ratio=1.0 if tie else None)
@@ -711,9 +715,12 @@ def _camera_matrix_guess(camera_matrix) -> np.ndarray:
     K0 = K0.reshape(3, 3)
     if not np.all(np.isfinite(K0)):
         raise ValueError(f"camera_matrix must be finite, got {K0.tolist()}")
-    if K0[1, 0] != 0 or K0[2, 0] != 0 or K0[2, 1] != 0 or K0[2, 2] != 1:
+    tol = 1e-9 * max(abs(K0[0, 0]), abs(K0[1, 1]), 1.0)  # (rounding, from a decomposition say)
+    if max(abs(K0[1, 0]), abs(K0[2, 0]), abs(K0[2, 1])) > tol or abs(K0[2, 2] - 1) > 1e-9:
         raise ValueError("camera_matrix must be [[fx, skew, cx], [0, fy, cy], [0, 0, 1]], got "
                          f"{K0.tolist()}")
+    K0[1, 0] = K0[2, 0] = K0[2, 1] = 0.0
+    K0[2, 2] = 1.0
     if not (K0[0, 0] >= 1 and K0[1, 1] >= 1):
         raise ValueError(f"camera_matrix must have focal lengths of at least 1 pixel, got fx = "
                          f"{K0[0, 0]:g}, fy = {K0[1, 1]:g}")

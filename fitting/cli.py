@@ -104,7 +104,11 @@ def _check_args(args) -> tuple[int, int]:
         raise ValueError(f"-o {args.output} is a folder: give a file name (camera.yaml)")
     for path in (args.output, plot):
         if path and not os.path.isdir(path) and not path.endswith(os.sep):
+            # The writers create missing folders (-o out/camera.yaml on a fresh clone): the nearest
+            # one that exists must be a writable folder.
             folder = os.path.dirname(os.path.abspath(path))
+            while not os.path.exists(folder):
+                folder = os.path.dirname(folder)
             if not (os.path.isdir(folder) and os.access(folder, os.W_OK)):
                 raise ValueError(f"cannot write {path}: {folder} is not a writable folder")
     if plot:
@@ -217,6 +221,7 @@ def _run_calibrate(args) -> int:
             path = os.path.join(path, "residuals.png")
         elif len(os.path.splitext(path)[1]) <= 1:  # no extension ("res" or "res."): PNG
             path = path.rstrip(".") + ".png"
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)  # as -o does
         plot_residuals(res, det.image_points, path)
         print(f"wrote {path}", file=out)
     if args.json:
@@ -253,7 +258,9 @@ def _run_stereo(args) -> int:
     print(f"diffcam calibrate-stereo: {len(pairs)} of {len(left)} pairs with a {args.pattern} "
           "board in both images", file=out)
     if len(pairs) == 0:
-        print("error: no pair has the board in both images", file=sys.stderr)
+        unread = [d for d in (dl, dr) if not d.used and d.skipped]
+        why = _nothing_found(unread[0]) if unread else "no pair has the board in both images"
+        print(f"error: {why}", file=sys.stderr)
         return 2
     if dl.image_size != dr.image_size:
         print(f"error: the left images are {dl.image_size[0]}x{dl.image_size[1]} and the right "

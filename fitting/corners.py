@@ -77,7 +77,8 @@ class Detections:
 
     - `image_points`: per used image, `(W*H, 2)` float64 pixels.
     - `used`: the used images' paths, in the order of `image_points`.
-    - `skipped`: `(path, reason)` of the images without a (complete) board.
+    - `skipped`: `(path, reason)` of the images not used: unreadable, without a (complete) board, or
+      of another size than most.
     - `image_size`: `(width, height)` shared by the used images.
     """
 
@@ -141,9 +142,14 @@ def find_chessboard_corners(
     if isinstance(pattern_size, str):
         pattern_size = parse_pattern(pattern_size)
     pattern_size = check_pattern(pattern_size)
-    if not (isinstance(window, (int, np.integer)) and window >= 0):
+    try:
+        ok = not isinstance(window, bool) and float(window) == int(window) and window >= 0
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok:
         raise ValueError(f"window must be an integer >= 0 (the cornerSubPix half window in px; 0: "
                          f"no refinement), got {window!r}")
+    window = int(window)
     if detector not in ("sb", "classic"):
         raise ValueError(f"detector must be 'sb' or 'classic', got {detector!r}")
     files = expand_images(images)

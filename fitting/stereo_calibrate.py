@@ -28,6 +28,7 @@ from .calibrate import (
     _layout,
     _schur_cov,
     calibrate_camera,
+    check_in_image,
     check_reject,
     check_views,
     names_tuple,
@@ -205,22 +206,27 @@ def stereo_calibrate(
               reject_outliers=reject_outliers, max_iter=max_iter, xtol=xtol, ftol=ftol, gtol=gtol,
               sigma_tol=sigma_tol)
     all_fixed = tuple(names)
+    check_in_image(imgl, size, "image_points_left")
+    check_in_image(imgr, size, "image_points_right")
+
+    def mono(side, img, K, D, **kw):
+        try:
+            return calibrate_camera(obj, img, size, camera_matrix=K, dist_coeffs=D, **kw)
+        except ValueError as e:  # (DegenerateViewsError too) named for the camera it is about
+            raise type(e)(f"{side} camera: {e}") from e
+
     if fix_intrinsic:
         kw_fixed = dict(kw, fix=fix + all_fixed, free=())
-        mono_l = calibrate_camera(obj, imgl, size, camera_matrix=camera_matrix_left,
-                                  dist_coeffs=dist_coeffs_left, **kw_fixed)
-        mono_r = calibrate_camera(obj, imgr, size, camera_matrix=camera_matrix_right,
-                                  dist_coeffs=dist_coeffs_right, **kw_fixed)
+        mono_l = mono("left", imgl, camera_matrix_left, dist_coeffs_left, **kw_fixed)
+        mono_r = mono("right", imgr, camera_matrix_right, dist_coeffs_right, **kw_fixed)
         Kl, Dl = np.asarray(camera_matrix_left, float), np.asarray(
             dist_coeffs_left if dist_coeffs_left is not None else np.zeros(model.nd), float)
         Kr, Dr = np.asarray(camera_matrix_right, float), np.asarray(
             dist_coeffs_right if dist_coeffs_right is not None else np.zeros(model.nd), float)
         mask_cam = np.zeros_like(mask)
     else:
-        mono_l = calibrate_camera(obj, imgl, size, camera_matrix=camera_matrix_left,
-                                  dist_coeffs=dist_coeffs_left, **kw)
-        mono_r = calibrate_camera(obj, imgr, size, camera_matrix=camera_matrix_right,
-                                  dist_coeffs=dist_coeffs_right, **kw)
+        mono_l = mono("left", imgl, camera_matrix_left, dist_coeffs_left, **kw)
+        mono_r = mono("right", imgr, camera_matrix_right, dist_coeffs_right, **kw)
         Kl, Dl = mono_l.camera_matrix, mono_l.dist_coeffs
         Kr, Dr = mono_r.camera_matrix, mono_r.dist_coeffs
         mask_cam = mask

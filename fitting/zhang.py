@@ -418,7 +418,7 @@ def _closed_form_fallback(error, H, image_size, centre, skew, fixed_pp, aspect_r
     """The closed form with the principal point at the image centre (OpenCV's initialisation) where
     the full one failed on these views; else `error` again, naming the views whose removal would let
     the full closed form succeed, if any (a bad detection among good views)."""
-    if _check_constraints(len(H), skew, None, aspect_ratio) and not (skew or fixed_pp):
+    if not (skew or fixed_pp):  # (fixed, or free skew, it is the failed closed form itself)
         try:
             return intrinsics_from_homographies(H, image_size, principal_point=centre,
                                                 aspect_ratio=aspect_ratio)
@@ -482,6 +482,9 @@ def initial_guess(mode: str, plane_xy, image_points, weights, image_size, *, K=N
     if mode == "zhang":
         w, h = image_size
         centre = ((w - 1) / 2, (h - 1) / 2)
+        # Too few views for this closed form is the caller's error, not a case for the fallback
+        # (OpenCV calibrates one view from the centre start; the data do not determine the result).
+        _check_constraints(len(H), skew, centre if fixed_pp else None, aspect_ratio)
         try:
             K = intrinsics_from_homographies(H, image_size, skew=skew,
                                              principal_point=centre if fixed_pp else None,

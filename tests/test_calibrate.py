@@ -393,6 +393,9 @@ def test_bad_options_and_guesses_are_named(views):
         # Held at the closed form's rough guess (5 % off), reported as converged, before.
         (dict(fix=("fx",)), ValueError, "fixing fx needs an initial camera_matrix"),
         (dict(fix=("fy",)), ValueError, "fixing fy needs an initial camera_matrix"),
+        (dict(fix=("fx", "aspect_ratio")), ValueError, "fixing fx needs"),
+        (dict(distortion="fisheye", fix=("focal_length",)), ValueError,
+         "fixing fx and fy needs an initial camera_matrix"),  # (held at max(w, h) / pi before)
         # Padded or cut to the model's count without a word, before (OpenCV raises).
         (dict(camera_matrix=K, dist_coeffs=[0.1, 0.0, 0.0]), ValueError, "3 coefficients"),
         (dict(camera_matrix=K, dist_coeffs=np.r_[np.zeros(5), 0.1, 0, 0]), ValueError,
@@ -407,8 +410,12 @@ def test_bad_options_and_guesses_are_named(views):
         calibrate_camera(obj, far, SIZE)
     with pytest.raises(ValueError, match="within .* px of the origin"):
         calibrate_camera(obj, img, (10**9, 10**9))  # read as "tilt the board" before
-    # Coefficients the model does not have may be given as 0 (an 8-coefficient guess, say).
-    res = calibrate_camera(obj, img, SIZE, camera_matrix=K, dist_coeffs=np.zeros(8))
+    # Coefficients the model does not have may be given as 0 (an 8-coefficient guess, say); numpy
+    # scalars, integral floats and a camera matrix with rounding below its last row are valid.
+    Kr = K.copy()
+    Kr[1, 0], Kr[2, 2] = 1e-17, 1.0 + 1e-16
+    res = calibrate_camera(obj, img, SIZE, camera_matrix=Kr, dist_coeffs=np.zeros(8),
+                           max_iter=200.0, loss_scale=np.array(1.0), reject_outliers=np.float64(5))
     assert res.converged and len(res.dist_coeffs) == 5
     # A start the solver cannot evaluate (a guess with skew 1e4 puts points behind the camera): a
     # result flagged not converged that says what to check, not LAPACK's LinAlgError on NaN.

@@ -17,7 +17,7 @@ def _no_persistent_cache(monkeypatch):
 
 
 def test_calibrate_bundled_images_json_yaml_plot(tmp_path, capsys):
-    out = str(tmp_path / "camera.yaml")
+    out = str(tmp_path / "new" / "camera.yaml")  # (a folder that -o creates, as out/ on a clone)
     plot = str(tmp_path / "res")  # no extension: PNG, and the summary names the file written
     rc = main(["calibrate", os.path.join(BOUGUET, "left*.jpg"), "--pattern", "9x6", "--square",
                "30", "--window", "7", "--fix", "k3", "-o", out, "--json", "--plot", plot,
@@ -74,12 +74,13 @@ def test_bad_arguments(tmp_path, capsys):
     # Mistakes on the command line are named before any image is read (they came after the
     # detection and the solve, or as OpenCV's traceback, before).
     left = os.path.join(BOUGUET, "left*.jpg")
+    (tmp_path / "f.txt").write_text("a file, not a folder")
     for extra, match in [(["--pattern", "2x6"], "at least 3 x 3"),
                          (["--square", "0"], "--square must be a positive"),
                          (["--window", "-3"], "--window must be >= 0"),
                          (["--fix", "fx"], "cannot hold the focal length"),
                          (["-o", str(tmp_path)], "is a folder"),
-                         (["-o", str(tmp_path / "no" / "x.yaml")], "not a writable folder")]:
+                         (["-o", str(tmp_path / "f.txt" / "x.yaml")], "not a writable folder")]:
         args = ["calibrate", left, "--pattern", "9x6", "--square", "30", "--no-progress", *extra]
         assert main(args) == 2, extra
         err = capsys.readouterr().err
@@ -99,12 +100,14 @@ def test_image_size_is_the_most_common(tmp_path, capsys):
     files = sorted(p for p in os.listdir(BOUGUET) if p.startswith("left"))[:3]
     small = cv2.resize(cv2.imread(os.path.join(BOUGUET, files[0])), (320, 240))
     cv2.imwrite(str(tmp_path / "a_thumb.png"), small)
+    big = cv2.resize(cv2.imread(os.path.join(BOUGUET, files[1])), (960, 720))
+    cv2.imwrite(str(tmp_path / "z_big.png"), big)  # (neither the first, nor the last, nor the largest)
     for f in files:
         os.symlink(os.path.join(BOUGUET, f), tmp_path / f)
     det = find_chessboard_corners(str(tmp_path), (9, 6), window=7, progress=False)
     assert det.image_size == (640, 480) and len(det.used) == 3
-    assert [os.path.basename(p) for p, _ in det.skipped] == ["a_thumb.png"]
-    assert "differs" in det.skipped[0][1]
+    assert [os.path.basename(p) for p, _ in det.skipped] == ["a_thumb.png", "z_big.png"]
+    assert all("differs" in why for _, why in det.skipped)
     # Stereo takes one image size for both cameras: left and right of different sizes are an error.
     right = tmp_path / "right"
     right.mkdir()

@@ -105,5 +105,11 @@ def test_outlier_rejection(bouguet):
     assert res.converged, res.reason
     assert truth <= set(res.rejected) and len(res.rejected) < 0.1 * 2 * 54 * len(il)
     assert np.all(np.abs(res.T - clean.T) < clean.std_T)
-    v, j, cam = sorted(truth)[0]
-    assert not (res.inliers_left if cam == "left" else res.inliers_right)[v][j]
+    inliers = {"left": res.inliers_left, "right": res.inliers_right}
+    other = {"left": "right", "right": "left"}
+    # Removed in the camera where it is off; the same corner in the other camera is kept, but for
+    # the few that are rejected on their own (about 7 % of Bouguet's corners at 3 sigma: with a
+    # rejection in both cameras, all 20 would go).
+    assert all(not inliers[cam][v][j] for v, j, cam in truth)
+    kept = sum(bool(inliers[other[cam]][v][j]) for v, j, cam in truth)
+    assert kept >= 16, kept
