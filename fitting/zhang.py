@@ -418,7 +418,9 @@ def _closed_form_fallback(error, H, image_size, centre, skew, fixed_pp, aspect_r
     """The closed form with the principal point at the image centre (OpenCV's initialisation) where
     the full one failed on these views; else `error` again, naming the views whose removal would let
     the full closed form succeed, if any (a bad detection among good views)."""
-    if not (skew or fixed_pp):  # (fixed, or free skew, it is the failed closed form itself)
+    # (With the principal point already fixed, that is the closed form that failed; with free skew
+    # a fixed principal point is not supported.)
+    if not (skew or fixed_pp):
         try:
             return intrinsics_from_homographies(H, image_size, principal_point=centre,
                                                 aspect_ratio=aspect_ratio)
