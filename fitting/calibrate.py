@@ -825,14 +825,9 @@ def calibrate_camera(
     sol = solve(a0, poses0, w)
     rejected: list = []
     if reject_outliers is not None:
-        for _ in range(OUTLIER_ROUNDS):
-            step = reject_step(sol.residuals, w, reject_outliers)
-            if step is None:
-                break
-            w, out = step
-            rejected += [(int(i), int(j)) for i, j in zip(*np.nonzero(out))]
-            sol = solve(sol.shared, sol.views, w)
-        rejected.sort()
+        w0 = w
+        sol, w = reject_loop(solve, sol, w0, reject_outliers)
+        rejected = [(int(i), int(j)) for i, j in zip(*np.nonzero((w0 > 0) & ~(w > 0)))]
     sol, parts = settle_sigma_tol(lambda a, p, s, m: solve(a, p, w, s, m), sol, mask, max_iter)
     return _mono_result(model, tie, names, mask, sol, w, counts, size, distortion,
                         loss, loss_scale, rejected, K0, method, parts)
@@ -841,19 +836,37 @@ def calibrate_camera(
 OUTLIER_ROUNDS = 5  # reject_outliers: at most this many rounds of rejection and re-solve
 
 
-def reject_step(residuals, w, k, cameras=1):
-    """One round of `reject_outliers`: the weights with the corners whose error norm exceeds `k`
-    robust sigmas (1.4826 * the median absolute coordinate error of the corners in use) set to 0, and
-    the mask of those corners; None when there are none. `residuals (V, P, 2)` and `w (V, P)` may hold
-    `cameras` cameras' corners side by side (a rig's left and right); a view left with fewer than 4
-    corners in a camera is an error (its pose would be undetermined)."""
+def reject_loop(solve, sol, w0, k, cameras=1):
+    """`reject_outliers=k`: the solution and the weights once the set of rejected corners is stable
+    (or after `OUTLIER_ROUNDS` rounds). Each round judges every corner of `w0` at the current
+    solution (`reject_step`), so a corner rejected while an outlier still pulled the solution comes
+    back once it fits; `solve(shared, views, w, max_iter=...)` runs the solver (`max_iter=0` only
+    evaluates the residuals of the corners that `w` weights)."""
+    w = w0
+    for _ in range(OUTLIER_ROUNDS):
+        e = sol.residuals if w is w0 else solve(sol.shared, sol.views, w0, max_iter=0).residuals
+        w_new = reject_step(e, w, w0, k, cameras)
+        if w_new is None:
+            break
+        w = w_new
+        sol = solve(sol.shared, sol.views, w)
+    return sol, w
+
+
+def reject_step(residuals, w, w0, k, cameras=1):
+    """One round of `reject_outliers`: the weights `w0` with the corners whose error norm exceeds `k`
+    robust sigmas set to 0, or None when that is the set `w` already has. Sigma is 1.4826 * the median
+    absolute coordinate error of the corners `w` keeps; `residuals (V, P, 2)` are those of every
+    corner of `w0 (V, P)`, which may hold `cameras` cameras' corners side by side (a rig's left and
+    right). A view left with fewer than 4 corners in a camera is an error (its pose would be
+    undetermined)."""
     used = w > 0
     sig = 1.4826 * np.median(np.abs(residuals[used]))
-    out = used & (np.linalg.norm(residuals, axis=-1) > k * max(sig, 1e-12))
-    if not out.any():
+    out = (w0 > 0) & (np.linalg.norm(residuals, axis=-1) > k * max(sig, 1e-12))
+    w_new = np.where(out, 0.0, w0)
+    if np.array_equal(w_new > 0, used):
         return None
-    w = np.where(out, 0.0, w)
-    per = w.reshape(len(w), cameras, -1)
+    per = w_new.reshape(len(w_new), cameras, -1)
     few = np.flatnonzero(((per > 0).sum(-1) < 4).any(-1))
     if few.size:
         raise ValueError(
@@ -861,7 +874,7 @@ def reject_step(residuals, w, k, cameras=1):
             f"{k} sigma: either the threshold is too small for the noise (3 is usual), or the view "
             "does not fit the others (wrong corner order, another board, a bad detection) and should "
             "be removed")
-    return w, out
+    return w_new
 
 
 def _drho_np(s, loss, c):

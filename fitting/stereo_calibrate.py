@@ -21,7 +21,6 @@ import numpy as np
 
 from . import lm, zhang
 from .calibrate import (
-    OUTLIER_ROUNDS,
     CameraModel,
     _camera_matrix_from,
     _image_size,
@@ -34,7 +33,7 @@ from .calibrate import (
     names_tuple,
     pad_views,
     pose_covariance,
-    reject_step,
+    reject_loop,
     rotate,
     settle_sigma_tol,
     std_opencv_order,
@@ -245,23 +244,19 @@ def stereo_calibrate(
     smodel = StereoModel(model)
     # numpy in, numpy out: structured_lm runs in float64 whatever the caller's setting.
     data = (X, uvl, uvr, np.full(len(X), float(tie)))
-    solve = lambda a, p, sigma_tol, max_iter=max_iter: lm.structured_lm(
+    solve = lambda a, p, w, sigma_tol=sigma_tol, max_iter=max_iter: lm.structured_lm(
         smodel, a, p, data, w, mask=full_mask, loss=loss, loss_scale=loss_scale, max_iter=max_iter,
         xtol=xtol, ftol=ftol, gtol=gtol, sigma_tol=sigma_tol)
-    sol = solve(a0, poses0, sigma_tol)
+    sol = solve(a0, poses0, w)
     P = X.shape[1]
     rejected: list = []
     if reject_outliers is not None:
-        for _ in range(OUTLIER_ROUNDS):
-            step = reject_step(sol.residuals, w, reject_outliers, cameras=2)
-            if step is None:
-                break
-            w, out = step  # (the solver's closure reads w)
-            rejected += [(int(i), int(j) % P, ("left", "right")[j // P])
-                         for i, j in zip(*np.nonzero(out))]
-            sol = solve(sol.shared, sol.views, sigma_tol)
-        rejected.sort()
-    sol, parts = settle_sigma_tol(solve, sol, full_mask, max_iter)
+        w0 = w
+        sol, w = reject_loop(solve, sol, w0, reject_outliers, cameras=2)
+        rejected = sorted((int(i), int(j) % P, ("left", "right")[j // P])
+                          for i, j in zip(*np.nonzero((w0 > 0) & ~(w > 0))))
+    sol, parts = settle_sigma_tol(lambda a, p, s, m: solve(a, p, w, s, m), sol, full_mask,
+                                  max_iter)
     n = model.n
     a = sol.shared
     e = sol.residuals

@@ -523,6 +523,22 @@ def test_robust_loss_and_outlier_rejection(views):
         calibrate_camera(obj, wrong, SIZE, reject_outliers=3.0)
 
 
+def test_rejection_readmits_a_corner_that_fits():
+    # Each round judges every corner at the current solution: one rejected earlier (while an outlier
+    # pulled the solution) that fits now comes back; the outlier stays out; then the set is stable.
+    e = np.random.default_rng(0).normal(scale=0.3, size=(3, 20, 2))
+    e[0, 7], e[1, 4] = [0.1, 0.0], [9.0, 0.0]
+    w0 = np.ones((3, 20))
+    w = w0.copy()
+    w[0, 7] = 0.0
+    w_new = calibrate.reject_step(e, w, w0, 3.0)
+    assert w_new[0, 7] == 1 and w_new[1, 4] == 0
+    assert calibrate.reject_step(e, w_new, w0, 3.0) is None
+    with pytest.raises(ValueError, match=r"view\(s\) \[2\]: fewer than 4 corners"):
+        e[2, 3:] = 50.0
+        calibrate.reject_step(e, w_new, w0, 3.0)
+
+
 def test_monte_carlo_sigma_is_honest():
     # 100 noise draws on fixed poses; the empirical spread must match the reported 1-sigma.
     poses = synthetic_poses(N_VIEWS, seed=11)

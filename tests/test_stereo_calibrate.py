@@ -103,7 +103,9 @@ def test_outlier_rejection(bouguet):
     res = stereo_calibrate(obj, bad["left"], bad["right"], (640, 480), fix=("k3",),
                            reject_outliers=3.0)
     assert res.converged, res.reason
-    assert truth <= set(res.rejected) and len(res.rejected) < 0.1 * 2 * 54 * len(il)
+    # (61 of the 1404 corners: a corner rejected while the outliers still pulled the rig comes back
+    # once it fits; without that, 120 stayed out)
+    assert truth <= set(res.rejected) and len(res.rejected) < 0.06 * 2 * 54 * len(il)
     assert np.all(np.abs(res.T - clean.T) < clean.std_T)
     inliers = {"left": res.inliers_left, "right": res.inliers_right}
     other = {"left": "right", "right": "left"}
