@@ -789,7 +789,8 @@ def calibrate_camera(
       `"arctan"` on each corner's pixel-error norm, with `loss_scale` in pixels.
     - `reject_outliers`: `k`: after solving, corners whose error norm exceeds `k` robust sigmas
       (1.4826 * the median absolute coordinate error) are removed and the problem re-solved, until the
-      set is stable (at most 5 rounds). A view left with fewer than 4 corners is an error (remove it).
+      set is stable (at most 5 rounds; each round judges every corner at the current solution, so one
+      rejected earlier comes back once it fits). A view left with fewer than 4 corners is an error.
     - `camera_matrix`, `dist_coeffs`: an initial guess (OpenCV's CALIB_USE_INTRINSIC_GUESS).
     - `max_iter`, `xtol`, `ftol`, `gtol`, `sigma_tol`: the Levenberg-Marquardt stopping criteria
       (`fitting.lm`): at most `max_iter` iterations; stop on a relative step below `xtol`, a
