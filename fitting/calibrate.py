@@ -36,6 +36,7 @@ from diffcam.distortion import FisheyeDistortion, NoDistortion, OpenCVDistortion
 from diffcam.pinhole import Intrinsics
 
 from . import lm, zhang
+from ._args import is_real
 
 DISTORTIONS = {
     "none": ("opencv", 0),
@@ -397,24 +398,15 @@ def check_views(object_points, image_points, name="image_points"):
     return obj, img
 
 
-def _is_number(x) -> bool:
-    """A real number: a Python or numpy scalar, or a 0-d array, not a bool nor a string."""
-    if isinstance(x, (bool, np.bool_)):
-        return False
-    if isinstance(x, (int, float, np.integer, np.floating)):
-        return True
-    return np.ndim(x) == 0 and np.issubdtype(np.asarray(x).dtype, np.number) and not np.iscomplexobj(x)
-
-
 def check_loss(loss, loss_scale):
     if loss not in LOSSES:
         raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
-    if not (_is_number(loss_scale) and math.isfinite(float(loss_scale)) and loss_scale > 0):
+    if not (is_real(loss_scale) and math.isfinite(float(loss_scale)) and loss_scale > 0):
         raise ValueError(f"loss_scale must be a positive number of pixels, got {loss_scale!r}")
 
 
 def check_reject(reject_outliers):
-    if reject_outliers is not None and not (_is_number(reject_outliers) and reject_outliers > 0):
+    if reject_outliers is not None and not (is_real(reject_outliers) and reject_outliers > 0):
         raise ValueError(f"reject_outliers must be a positive multiple of sigma (3 is usual), got "
                          f"{reject_outliers!r}")
 
@@ -676,7 +668,7 @@ def _initial_shared(model: CameraModel, tie, fixed, obj, img, X, uv, w, image_si
     else:
         xy = pad_views([np.c_[p, np.zeros(len(p))] for p in xy], img)[0][..., :2]
         plane_T = np.stack(plane_T)
-    if camera_matrix is None and ("fx" in fixed or ("fy" in fixed and not tie)):
+    if camera_matrix is None and holds_focal(fixed, tie):
         held = "fx" if tie else " and ".join(x for x in ("fx", "fy") if x in fixed)  # (tie: fy / fx)
         raise ValueError(f"fixing {held} needs an initial camera_matrix (without one it would be "
                          "held at the rough initial estimate)")
@@ -701,6 +693,12 @@ def _initial_shared(model: CameraModel, tie, fixed, obj, img, X, uv, w, image_si
         D = dist_coeffs_guess(dist_coeffs, model)
         a0[5:5 + len(D)] = D
     return a0, poses, K0, method
+
+
+def holds_focal(fixed, tie) -> bool:
+    """Whether `fix=` holds a focal length (fx, or fy other than by a tied aspect ratio, which holds
+    fy / fx): that needs an initial camera matrix."""
+    return "fx" in fixed or ("fy" in fixed and not tie)
 
 
 def _camera_matrix_guess(camera_matrix) -> np.ndarray:
@@ -826,9 +824,8 @@ def calibrate_camera(
     sol = solve(a0, poses0, w)
     rejected: list = []
     if reject_outliers is not None:
-        w0 = w
-        sol, w = reject_loop(solve, sol, w0, reject_outliers)
-        rejected = [(int(i), int(j)) for i, j in zip(*np.nonzero((w0 > 0) & ~(w > 0)))]
+        sol, w, out = reject_loop(solve, sol, w, reject_outliers)
+        rejected = [(int(i), int(j)) for i, j in zip(*np.nonzero(out))]
     sol, parts = settle_sigma_tol(lambda a, p, s, m: solve(a, p, w, s, m), sol, mask, max_iter)
     return _mono_result(model, tie, names, mask, sol, w, counts, size, distortion,
                         loss, loss_scale, rejected, K0, method, parts)
@@ -838,11 +835,11 @@ OUTLIER_ROUNDS = 5  # reject_outliers: at most this many rounds of rejection and
 
 
 def reject_loop(solve, sol, w0, k, cameras=1):
-    """`reject_outliers=k`: the solution and the weights once the set of rejected corners is stable
-    (or after `OUTLIER_ROUNDS` rounds). Each round judges every corner of `w0` at the current
-    solution (`reject_step`), so a corner rejected while an outlier still pulled the solution comes
-    back once it fits; `solve(shared, views, w, max_iter=...)` runs the solver (`max_iter=0` only
-    evaluates the residuals of the corners that `w` weights)."""
+    """`reject_outliers=k`: the solution, the weights and the mask of the rejected corners once that
+    set is stable (or after `OUTLIER_ROUNDS` rounds). Each round judges every corner of `w0` at the
+    current solution (`reject_step`), so a corner rejected while an outlier still pulled the solution
+    comes back once it fits; `solve(shared, views, w, max_iter=...)` runs the solver (`max_iter=0`
+    only evaluates the residuals of the corners that `w` weights)."""
     w = w0
     for _ in range(OUTLIER_ROUNDS):
         e = sol.residuals if w is w0 else solve(sol.shared, sol.views, w0, max_iter=0).residuals
@@ -851,7 +848,7 @@ def reject_loop(solve, sol, w0, k, cameras=1):
             break
         w = w_new
         sol = solve(sol.shared, sol.views, w)
-    return sol, w
+    return sol, w, (w0 > 0) & ~(w > 0)
 
 
 def reject_step(residuals, w, w0, k, cameras=1):

@@ -82,7 +82,7 @@ def _add_stereo(p: argparse.ArgumentParser):
 def _check_args(args) -> tuple[int, int]:
     """The command line's mistakes, before any image is read: the pattern, the square, the window,
     the fixed names, the output files and the plot extra. Returns the pattern."""
-    from .calibrate import FIX_GROUPS, _layout
+    from .calibrate import FIX_GROUPS, _layout, holds_focal
     from .corners import parse_pattern
 
     pattern = parse_pattern(args.pattern)
@@ -91,7 +91,7 @@ def _check_args(args) -> tuple[int, int]:
     if args.window < 0:
         raise ValueError(f"--window must be >= 0 (0: no sub-pixel refinement), got {args.window}")
     _, names, _, fixed, tied = _layout(args.distortion, **_fix_free(args))
-    if "fx" in fixed or ("fy" in fixed and not tied):
+    if holds_focal(fixed, tied):
         raise ValueError("--fix cannot hold the focal length (fx, fy, focal_length): the command "
                          "line gives no initial camera matrix; --fix aspect_ratio holds fy / fx")
     for name in args.fix:

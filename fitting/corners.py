@@ -15,6 +15,8 @@ import sys
 
 import numpy as np
 
+from ._args import is_count
+
 
 def board_points(pattern_size: tuple[int, int], square_size: float) -> np.ndarray:
     """`(W*H, 3)` object points of a chessboard's inner corners, in OpenCV's detection order.
@@ -142,11 +144,7 @@ def find_chessboard_corners(
     if isinstance(pattern_size, str):
         pattern_size = parse_pattern(pattern_size)
     pattern_size = check_pattern(pattern_size)
-    try:
-        ok = not isinstance(window, bool) and float(window) == int(window) and window >= 0
-    except (TypeError, ValueError, OverflowError):
-        ok = False
-    if not ok:
+    if not is_count(window):
         raise ValueError(f"window must be an integer >= 0 (the cornerSubPix half window in px; 0: "
                          f"no refinement), got {window!r}")
     window = int(window)

@@ -97,6 +97,8 @@ from jax import lax
 from diffcam._custom_types import Array, Float
 from diffcam._fusion import fenced
 
+from ._args import is_count, is_real
+
 LOSSES = ("l2", "huber", "cauchy", "soft_l1", "arctan")
 
 # Stop reasons (the `stop` field of `LMSolution`); `STOP_MESSAGES` has their text.
@@ -593,18 +595,10 @@ def structured_lm(
     """
     if loss not in LOSSES:
         raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
-    try:  # an integer, or an integral float or 0-d array (200.0, np.array(200))
-        integral = not isinstance(max_iter, bool) and float(max_iter) == int(max_iter)
-    except (TypeError, ValueError, OverflowError):
-        integral = False
-    if not (integral and max_iter >= 0):
+    if not is_count(max_iter):
         raise ValueError(f"max_iter must be an integer >= 0, got {max_iter!r}")
     for name, tol in (("xtol", xtol), ("ftol", ftol), ("gtol", gtol), ("sigma_tol", sigma_tol)):
-        try:
-            ok = not isinstance(tol, bool) and math.isfinite(float(tol)) and tol >= 0
-        except (TypeError, ValueError):
-            ok = False
-        if not ok:
+        if not (is_real(tol) and math.isfinite(float(tol)) and tol >= 0):
             raise ValueError(f"{name} must be a finite number >= 0, got {tol!r}")
     shared0 = np.asarray(shared0, np.float64)
     # The points that count (sigma_tol's degrees of freedom); a float, so that a new count does

@@ -251,10 +251,9 @@ def stereo_calibrate(
     P = X.shape[1]
     rejected: list = []
     if reject_outliers is not None:
-        w0 = w
-        sol, w = reject_loop(solve, sol, w0, reject_outliers, cameras=2)
+        sol, w, out = reject_loop(solve, sol, w, reject_outliers, cameras=2)
         rejected = sorted((int(i), int(j) % P, ("left", "right")[j // P])
-                          for i, j in zip(*np.nonzero((w0 > 0) & ~(w > 0))))
+                          for i, j in zip(*np.nonzero(out)))
     sol, parts = settle_sigma_tol(lambda a, p, s, m: solve(a, p, w, s, m), sol, full_mask,
                                   max_iter)
     n = model.n
