@@ -2,7 +2,9 @@
 
 `calibrate_camera` initialises by Zhang's closed form (`fitting.zhang`) and refines every parameter by
 the Schur-complement Levenberg-Marquardt of `fitting.lm` on the diffcam projection model
-(`diffcam.Camera`), in float64. OpenCV is never called to produce the answer.
+(`diffcam.Camera`), in float64. OpenCV is never called to produce the answer. The tilted-sensor
+model (opencv14) is refined from two starts, Zhang's and OpenCV's (the principal point at the image
+centre), and the lower cost is kept (`second_start`).
 
 Parameter layout of the shared (intrinsic) block, fixed for each distortion model:
 `[fx, fy, cx, cy, skew, d_1 .. d_k]` with the distortion coefficients in OpenCV's order
@@ -660,8 +662,9 @@ def _camera_matrix_from(a, tie):
 
 
 def _initial_shared(model: CameraModel, tie, fixed, obj, img, X, uv, w, image_size, camera_matrix,
-                    dist_coeffs):
-    """Initial shared vector and poses: Zhang (or the fisheye guess), or the caller's camera."""
+                    dist_coeffs, centre=False):
+    """Initial shared vector and poses: Zhang (or the fisheye guess), or the caller's camera.
+    `centre`: Zhang's closed form with the principal point at the image centre (OpenCV's start)."""
     xy, plane_T = zhang.plane_frames(obj)
     if plane_T is None:
         xy = X[..., :2]  # Z = 0 targets: the plane is the target's own
@@ -681,7 +684,7 @@ def _initial_shared(model: CameraModel, tie, fixed, obj, img, X, uv, w, image_si
         cfg = dict(check_tilt=not {"fx", "fy"} <= fixed)
     else:
         mode = "zhang"
-        cfg = dict(skew="skew" not in fixed, fixed_pp=bool({"cx", "cy"} & fixed),
+        cfg = dict(skew="skew" not in fixed, fixed_pp=centre or bool({"cx", "cy"} & fixed),
                    aspect_ratio=1.0 if tie else None)
     K0, poses, method = zhang.initial_guess(mode, xy, uv, w, image_size, plane_T=plane_T, **cfg)
     a0 = np.zeros(model.n)
@@ -693,6 +696,25 @@ def _initial_shared(model: CameraModel, tie, fixed, obj, img, X, uv, w, image_si
         D = dist_coeffs_guess(dist_coeffs, model)
         a0[5:5 + len(D)] = D
     return a0, poses, K0, method
+
+
+TWO_STARTS_NOTE = "Zhang's and the image centre's principal point"
+
+
+def second_start(model: CameraModel, fixed, camera_matrix) -> bool:
+    """Whether `calibrate_camera` also starts from the image centre's principal point (OpenCV's
+    start) and keeps the solution of lower cost: for the tilted-sensor model (opencv14) with a free
+    tilt and principal point and no initial camera matrix. A sensor tilt moves the image much as a
+    principal-point shift does, so the two are nearly degenerate, and which of the near-equal minima
+    the refinement reaches depends on the start: on Bouguet's 13 left views Zhang's start alone
+    ends at rms 0.18124 px (cx 366, 709 iterations), the centre's at OpenCV's 0.17862 (cx 209, 112
+    iterations). On his right views both end "not determined" (rcond below 1e-15), the centre's
+    lower, and below OpenCV's 0.18394 px. The other models reach the same minimum from either
+    start (Bouguet's views, left and right), so they run once. (`iterations` is the kept run's.)"""
+    # (A fixed principal point or tilt has one start; free skew has no closed form with a fixed
+    # principal point.)
+    return (model.model == "opencv" and model.nd == 14 and camera_matrix is None
+            and not ({"cx", "cy", "tau_x", "tau_y"} & fixed) and "skew" in fixed)
 
 
 def holds_focal(fixed, tie) -> bool:
@@ -789,7 +811,8 @@ def calibrate_camera(
       (1.4826 * the median absolute coordinate error) are removed and the problem re-solved, until the
       set is stable (at most 5 rounds; each round judges every corner at the current solution, so one
       rejected earlier comes back once it fits). A view left with fewer than 4 corners is an error.
-    - `camera_matrix`, `dist_coeffs`: an initial guess (OpenCV's CALIB_USE_INTRINSIC_GUESS).
+    - `camera_matrix`, `dist_coeffs`: an initial guess (OpenCV's CALIB_USE_INTRINSIC_GUESS). Without
+      one, the opencv14 model is refined from two starts (`second_start`), which doubles its time.
     - `max_iter`, `xtol`, `ftol`, `gtol`, `sigma_tol`: the Levenberg-Marquardt stopping criteria
       (`fitting.lm`): at most `max_iter` iterations; stop on a relative step below `xtol`, a
       relative cost decrease below `ftol`, a scaled gradient below `gtol`, or when the next step
@@ -822,6 +845,13 @@ def calibrate_camera(
         model, a, p, data, w, mask=mask, loss=loss, loss_scale=loss_scale, max_iter=max_iter,
         xtol=xtol, ftol=ftol, gtol=gtol, sigma_tol=sigma_tol)
     sol = solve(a0, poses0, w)
+    if second_start(model, fixed, camera_matrix):
+        a1, poses1, K1, _ = _initial_shared(model, tie, fixed, obj, img, X, uv, w, size, None,
+                                            dist_coeffs, centre=True)
+        sol1 = solve(a1, poses1, w)
+        if float(sol1.cost) < float(sol.cost) or not np.isfinite(sol.cost):
+            sol, K0, method = sol1, K1, zhang.CENTRE_START
+        method += f" (the lower cost of two starts: {TWO_STARTS_NOTE})"
     rejected: list = []
     if reject_outliers is not None:
         sol, w, out = reject_loop(solve, sol, w, reject_outliers)

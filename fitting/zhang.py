@@ -52,6 +52,8 @@ class DegenerateViewsError(ValueError):
 # below it, and a target this flat only perturbs the closed form's start (the refinement uses the
 # points as given).
 PLANAR_TOL = 1e-3
+# `InitialGuess.method` of the closed form with the principal point at the image centre (OpenCV's start).
+CENTRE_START = "Zhang closed form (principal point at the centre)"
 
 
 def plane_frames(object_points) -> tuple:
@@ -493,7 +495,7 @@ def initial_guess(mode: str, plane_xy, image_points, weights, image_size, *, K=N
                                              aspect_ratio=aspect_ratio)
         except DegenerateViewsError as error:
             K = _closed_form_fallback(error, H, image_size, centre, skew, fixed_pp, aspect_ratio)
-            method = "Zhang closed form (principal point at the centre)"
+            method = CENTRE_START
             fixed_pp = True  # (K's principal point is the centre: set it exactly below)
         if fixed_pp:
             K[0, 2], K[1, 2] = centre  # exactly, not through the normalisation round trip
@@ -502,7 +504,7 @@ def initial_guess(mode: str, plane_xy, image_points, weights, image_size, *, K=N
             # (few views, strong distortion) is replaced by the centre, as OpenCV initialises.
             K = intrinsics_from_homographies(H, image_size, principal_point=centre,
                                              aspect_ratio=aspect_ratio)
-            method = "Zhang closed form (principal point at the centre)"
+            method = CENTRE_START
     return InitialGuess(K, poses_from_homographies(K, H, plane_T), method)
 
 

@@ -223,6 +223,23 @@ def test_two_views_start_like_opencv():
     np.testing.assert_allclose(res.camera_matrix, K, atol=1e-2)
 
 
+def test_tilted_model_ends_at_opencvs_minimum():
+    # A sensor tilt moves the image much as a principal-point shift does. On Bouguet's left views
+    # Zhang's start alone ended in another minimum (rms 0.18124 px, cx 366, against OpenCV's 0.17862
+    # and cx 209); the tilted model also starts from the centre's principal point, and keeps the
+    # lower cost.
+    il = bouguet_corners()[2]
+    obj = [board()] * len(il)
+    flags = cv2.CALIB_RATIONAL_MODEL | cv2.CALIB_THIN_PRISM_MODEL | cv2.CALIB_TILTED_MODEL
+    rms, K, D, *_ = cv2.calibrateCamera(f32(obj), f32(il), (640, 480), None, None, flags=flags,
+                                        criteria=TIGHT)
+    res = calibrate_camera(obj, il, (640, 480), distortion="opencv14")
+    assert res.converged, res.reason
+    assert "two starts" in res.init_method and "at the centre" in res.init_method
+    assert res.rms <= rms + 1e-6, (res.rms, rms)
+    np.testing.assert_allclose(res.camera_matrix, K, atol=1e-2)  # (4e-4 px on 2026-12-20)
+
+
 def test_zhang1998_published():
     obj, img, ref = zhang_data()
     res = calibrate_camera(obj, img, (640, 480), fix=("k3", "tangential"), free=("skew",))
