@@ -3,7 +3,7 @@
 import cv2
 import numpy as np
 import pytest
-from calib_helpers import TIGHT, board, bouguet_corners, bouguet_reference, f32
+from calib_helpers import D_TRUE, K_TRUE, SIZE, TIGHT, board, bouguet_corners, bouguet_reference, f32
 
 from fitting.stereo_calibrate import stereo_calibrate
 
@@ -115,3 +115,42 @@ def test_outlier_rejection(bouguet):
     assert all(not inliers[cam][v][j] for v, j, cam in truth)
     kept = sum(bool(inliers[other[cam]][v][j]) for v, j, cam in truth)
     assert kept >= 16, kept
+
+
+def test_monte_carlo_sigma_is_honest():
+    # 200 noise draws (0.2 px) on a fixed synthetic rig of 13 views, the Bouguet fixture's shape (no
+    # second compilation): the empirical spread of each camera's fx, cx and k1 and of the rig's T
+    # and rotation vector must match the mean reported 1-sigma. (1000 draws gave 0.96-1.04.)
+    KL, DL = K_TRUE, D_TRUE
+    KR = np.array([[790.0, 0, 325.0], [0, 785.0, 240.0], [0, 0, 1]])
+    DR = np.array([-0.22, 0.08, -0.0008, 0.0006, 0.0])
+    om, T = np.deg2rad([1.5, -3.0, 0.8]), np.array([-100.0, 2.0, 3.0])
+    Rr = cv2.Rodrigues(om)[0]
+    X = board()
+    inside = lambda p: p.min() >= 5 and p[:, 0].max() <= SIZE[0] - 5 and p[:, 1].max() <= SIZE[1] - 5
+    rng = np.random.default_rng(11)
+    clean = []
+    while len(clean) < 13:
+        r = rng.normal(size=3) * 0.35
+        t = np.array([rng.uniform(-30, 130), rng.uniform(-60, 60), rng.uniform(450, 800)])
+        R = cv2.Rodrigues(r)[0]
+        t = t - R @ X.mean(0)
+        pl = cv2.projectPoints(X, r, t, KL, DL)[0][:, 0]
+        pr = cv2.projectPoints(X, cv2.Rodrigues(Rr @ R)[0], Rr @ t + T, KR, DR)[0][:, 0]
+        if inside(pl) and inside(pr):
+            clean.append((pl, pr))
+    obj = [X] * 13
+    est, std = [], []
+    for k in range(200):
+        noisy = np.random.default_rng(5000 + k)
+        draw = lambda p: (p + noisy.normal(size=p.shape) * 0.2).astype(np.float32).astype(float)
+        res = stereo_calibrate(obj, [draw(pl) for pl, _ in clean], [draw(pr) for _, pr in clean],
+                               SIZE, fix=("k3",))
+        assert res.converged, res.reason
+        sl, sr = res.std_intrinsics_left, res.std_intrinsics_right
+        est.append(np.r_[res.camera_matrix_left[0, [0, 2]], res.dist_coeffs_left[0],
+                         res.camera_matrix_right[0, [0, 2]], res.dist_coeffs_right[0], res.T, res.om])
+        std.append(np.r_[sl[[0, 2, 4]], sr[[0, 2, 4]], res.std_T, res.std_om])
+    ratio = np.std(est, axis=0, ddof=1) / np.mean(std, axis=0)
+    print("empirical / reported sigma (fx, cx, k1 left and right, T, om):", ratio)
+    assert np.all((ratio > 0.8) & (ratio < 1.25)), ratio
