@@ -1,10 +1,25 @@
-"""Calibration files in OpenCV's FileStorage YAML, and reading them back into diffcam cameras.
+"""Calibration files in OpenCV's FileStorage format, and reading them back into diffcam cameras.
 
-The layout is the one OpenCV's samples (`calibration.cpp`, `stereo_calib.cpp`) write and most tools
-read: `image_width`, `image_height`, `camera_matrix` (3x3), `distortion_coefficients` (1 x k), plus
-`distortion_model` ("opencv" or "fisheye"), `rms` and the 1-sigma `std_intrinsics` when known. A rig
-holds `camera_matrix_left/right`, `distortion_coefficients_left/right`, `R`, `T`, `E`, `F`
-(`X_right = R X_left + T`). Files are written and read by `cv2.FileStorage`, so OpenCV reads them too.
+**One camera.** The keys of OpenCV's calibration sample (`samples/cpp/calibration.cpp`,
+`tutorial_code/calib3d/camera_calibration`), which most tools read: `image_width`, `image_height`,
+`camera_matrix` (3 x 3), `distortion_coefficients` (1 x k), plus `distortion_model` (`"opencv"` or
+`"fisheye"`), `rms`, the 1-sigma `std_intrinsics` and `per_view_errors` when known.
+
+**A rig** (`X_right = R X_left + T`): `camera_matrix_left/right`, `distortion_coefficients_left/right`,
+`R`, `T`, `E`, `F`, `std_om` and `std_T`: the values `cv2.stereoCalibrate` returns, under those names.
+(OpenCV's `stereo_calib.cpp` sample writes another layout, `M1 D1 M2 D2` and `R T R1 R2 P1 P2 Q` in two
+files; it is not read here.)
+
+Files are written and read by `cv2.FileStorage`, so OpenCV reads them too, in YAML, XML or JSON (by
+the file's extension). Reading also accepts:
+- OpenCV's fisheye sample files, marked by `fisheye_model: 1` instead of `distortion_model`;
+- ROS `camera_info` YAML (`camera_matrix: {rows, cols, data}`, `distortion_model: plumb_bob`,
+  `rational_polynomial` or `equidistant`);
+- plain lists of numbers for the matrices.
+
+Without `distortion_model` or `fisheye_model`, the coefficients are OpenCV's pinhole model, whatever
+their count (a 4-coefficient file is opencv4, not fisheye). The cameras read back are in JAX's default
+dtype: float32 unless `jax_enable_x64` is on, so a file's values come back exactly only in float64.
 """
 
 from __future__ import annotations
@@ -13,23 +28,59 @@ import os
 
 import numpy as np
 
+MODELS = ("opencv", "fisheye")
+# `distortion_model` values of other tools (ROS camera_info) and the diffcam model each means.
+MODEL_ALIASES = {"plumb_bob": "opencv", "rational_polynomial": "opencv", "equidistant": "fisheye"}
+OPENCV_COUNTS = (0, 4, 5, 8, 12, 14)
 
-def _fs(path, mode):
+
+# ----------------------------------------------------------------------------------------------
+# Writing
+
+
+def _open_write(path):
     import cv2
 
-    if mode == cv2.FILE_STORAGE_WRITE:
-        parent = os.path.dirname(os.fspath(path))
-        if parent:
-            os.makedirs(parent, exist_ok=True)  # `-o out/camera.yaml` on a fresh clone
-    fs = cv2.FileStorage(os.fspath(path), mode)
+    parent = os.path.dirname(os.fspath(path))
+    if parent:
+        os.makedirs(parent, exist_ok=True)  # `-o out/camera.yaml` on a fresh clone
+    fs = cv2.FileStorage(os.fspath(path), cv2.FILE_STORAGE_WRITE)
     if not fs.isOpened():
-        raise OSError(f"cannot open {path} for {'writing' if mode else 'reading'}")
+        raise OSError(f"cannot open {path} for writing")
     return fs
 
 
+def _checked_size(image_size):
+    try:
+        w, h = (int(s) for s in image_size)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"image_size must be (width, height), got {image_size!r}") from e
+    if w <= 0 or h <= 0:
+        raise ValueError(f"image_size must be (width, height) with positive sizes, got {image_size!r}")
+    return w, h
+
+
+def _checked_camera(K, D, model, what=""):
+    """`K (3, 3)` and `D (1, k)` as float arrays, after the checks a reader would make."""
+    if model not in MODELS:
+        raise ValueError(f"model must be one of {MODELS}, got {model!r}")
+    K = np.asarray(K, float)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or not np.array_equal(K[2], [0, 0, 1]) or (
+            K[1, 0] or K[0, 0] <= 0 or K[1, 1] <= 0):
+        raise ValueError(f"camera_matrix{what} must be a finite [[fx, skew, cx], [0, fy, cy], "
+                         f"[0, 0, 1]] with fx, fy > 0, got {K.tolist()}")
+    D = np.zeros(0) if D is None else np.asarray(D, float).reshape(-1)
+    counts = (4,) if model == "fisheye" else OPENCV_COUNTS
+    if D.size not in counts or not np.all(np.isfinite(D)):
+        raise ValueError(f"dist_coeffs{what} must be {' or '.join(map(str, counts))} finite numbers "
+                         f"for the {model} model, got {D.tolist()}")
+    return K, D.reshape(1, -1)
+
+
 def _write_common(fs, image_size, distortion_model, rms):
-    fs.write("image_width", int(image_size[0]))
-    fs.write("image_height", int(image_size[1]))
+    w, h = _checked_size(image_size)
+    fs.write("image_width", w)
+    fs.write("image_height", h)
     fs.write("distortion_model", distortion_model)
     if rms is not None:
         fs.write("rms", float(rms))
@@ -38,20 +89,20 @@ def _write_common(fs, image_size, distortion_model, rms):
 def write_camera_yaml(path, result=None, *, camera_matrix=None, dist_coeffs=None, image_size=None,
                       model: str = "opencv") -> None:
     """Write one camera: from a `CalibrationResult`, or from `camera_matrix`, `dist_coeffs`,
-    `image_size`."""
-    import cv2
-
+    `image_size` and `model` (checked first: nothing is written for a camera that could not be read
+    back). The folders on the path are created."""
     if result is not None:
         camera_matrix, dist_coeffs = result.camera_matrix, result.dist_coeffs
         image_size, model = result.image_size, result.model
     if camera_matrix is None or image_size is None:
         raise ValueError("write_camera_yaml needs a result, or camera_matrix and image_size")
-    fs = _fs(path, cv2.FILE_STORAGE_WRITE)
+    K, D = _checked_camera(camera_matrix, dist_coeffs, model)
+    _checked_size(image_size)
+    fs = _open_write(path)
     try:
         _write_common(fs, image_size, model, None if result is None else result.rms)
-        fs.write("camera_matrix", np.asarray(camera_matrix, float))
-        D = np.zeros(0) if dist_coeffs is None else np.asarray(dist_coeffs, float)
-        fs.write("distortion_coefficients", D.reshape(1, -1))
+        fs.write("camera_matrix", K)
+        fs.write("distortion_coefficients", D)  # (1 x 0 without distortion: OpenCV's empty Mat)
         if result is not None:
             fs.write("std_intrinsics", np.asarray(result.std_intrinsics, float).reshape(1, -1))
             fs.write("per_view_errors", np.asarray(result.per_view_errors, float).reshape(1, -1))
@@ -60,87 +111,196 @@ def write_camera_yaml(path, result=None, *, camera_matrix=None, dist_coeffs=None
 
 
 def write_stereo_yaml(path, result) -> None:
-    """Write a rig from a `StereoCalibrationResult`."""
-    import cv2
-
-    fs = _fs(path, cv2.FILE_STORAGE_WRITE)
+    """Write a rig from a `StereoCalibrationResult` (the folders on the path are created)."""
+    cams = [_checked_camera(getattr(result, f"camera_matrix_{s}"), getattr(result, f"dist_coeffs_{s}"),
+                            result.model, f"_{s}") for s in ("left", "right")]
+    R, T = _checked_rig(result.R, result.T)
+    _checked_size(result.image_size)
+    fs = _open_write(path)
     try:
         _write_common(fs, result.image_size, result.model, result.rms)
-        fs.write("camera_matrix_left", result.camera_matrix_left)
-        fs.write("distortion_coefficients_left", result.dist_coeffs_left.reshape(1, -1))
-        fs.write("camera_matrix_right", result.camera_matrix_right)
-        fs.write("distortion_coefficients_right", result.dist_coeffs_right.reshape(1, -1))
-        fs.write("R", result.R)
-        fs.write("T", result.T.reshape(3, 1))
-        fs.write("E", result.E)
-        fs.write("F", result.F)
-        fs.write("std_om", result.std_om.reshape(3, 1))
-        fs.write("std_T", result.std_T.reshape(3, 1))
+        for side, (K, D) in zip(("left", "right"), cams):
+            fs.write(f"camera_matrix_{side}", K)
+            fs.write(f"distortion_coefficients_{side}", D)
+        fs.write("R", R)
+        fs.write("T", T.reshape(3, 1))
+        fs.write("E", np.asarray(result.E, float))
+        fs.write("F", np.asarray(result.F, float))
+        fs.write("std_om", np.asarray(result.std_om, float).reshape(3, 1))
+        fs.write("std_T", np.asarray(result.std_T, float).reshape(3, 1))
     finally:
         fs.release()
 
 
-def _mat(fs, name, required=True):
-    node = fs.getNode(name)
-    if node.empty():
-        if required:
-            raise ValueError(f"the calibration file has no '{name}' entry")
+def _checked_rig(R, T, where=""):
+    R, T = np.asarray(R, float), np.asarray(T, float)
+    if R.shape != (3, 3) or not np.all(np.isfinite(R)) or not np.allclose(R @ R.T, np.eye(3),
+                                                                          atol=1e-6) or (
+            np.linalg.det(R) <= 0):
+        raise ValueError(f"{where}R must be a 3 x 3 rotation matrix, got {R.tolist()}")
+    if T.size != 3 or not np.all(np.isfinite(T)):
+        raise ValueError(f"{where}T must be 3 finite numbers, got {T.tolist()}")
+    return R, T.reshape(3)
+
+
+# ----------------------------------------------------------------------------------------------
+# Reading
+
+
+def _open_read(path):
+    import cv2
+
+    if not os.path.exists(path):
+        raise FileNotFoundError(path)
+    if os.path.isdir(path):
+        raise ValueError(f"{path} is a folder, not a calibration file")
+    try:
+        fs = cv2.FileStorage(os.fspath(path), cv2.FILE_STORAGE_READ)
+        opened = fs.isOpened()
+    except (cv2.error, SystemError) as e:  # (cv2 raises SystemError on a file it cannot parse)
+        raise ValueError(f"{path}: not an OpenCV FileStorage file (YAML, XML or JSON) that "
+                         "cv2.FileStorage can parse") from e
+    if not opened:
+        raise ValueError(f"{path}: cv2.FileStorage cannot read it (empty, or not YAML, XML or JSON)")
+    return fs
+
+
+def _numbers(node):
+    """The numbers of a sequence node, or None where it holds something else."""
+    if not node.isSeq():
         return None
-    m = node.mat()
-    if m is None:
-        raise ValueError(f"'{name}' is not a matrix")
-    return np.asarray(m, float)
+    out = []
+    for i in range(node.size()):
+        item = node.at(i)
+        if not item.isReal() and not item.isInt():
+            return None
+        out.append(item.real())
+    return np.array(out, float)
 
 
-def _size_and_model(fs):
+def _mat(fs, name, path, required=True, hint=""):
+    """The matrix `name`: an `!!opencv-matrix` or `!!opencv-nd-matrix` (1 x 0 is empty), a ROS-style
+    `{rows, cols, data}` map, or a list of numbers (a vector)."""
+    import cv2
+
+    node = fs.getNode(name)
+    if node.empty() or node.isNone():
+        if required:
+            raise ValueError(f"{path} has no '{name}' entry{hint}")
+        return None
+    if node.isMap():
+        try:
+            m = node.mat()
+        except cv2.error:
+            m = None  # (a ROS map: no !!opencv-matrix tag)
+        rows, cols = node.getNode("rows"), node.getNode("cols")
+        if m is not None:
+            m = np.asarray(m, float)
+            if not (rows.empty() or cols.empty()) and m.size != int(rows.real()) * int(cols.real()):
+                raise ValueError(f"{path}: '{name}' has {m.size} values for {int(rows.real())} x "
+                                 f"{int(cols.real())}: a multi-channel matrix is not a camera's")
+            return m if rows.empty() else m.reshape(int(rows.real()), int(cols.real()))
+        if rows.empty() or cols.empty():
+            raise ValueError(f"{path}: '{name}' is a map without rows and cols, not a matrix")
+        r, c = int(rows.real()), int(cols.real())
+        values = np.zeros(0) if r * c == 0 else _numbers(node.getNode("data"))
+        if values is None or values.size != r * c:
+            raise ValueError(f"{path}: '{name}' does not hold {r} x {c} numbers")
+        return values.reshape(r, c)
+    values = _numbers(node)
+    if values is None:
+        raise ValueError(f"{path}: '{name}' is not a matrix or a list of numbers")
+    return values
+
+
+def _size(fs, path):
     w, h = fs.getNode("image_width"), fs.getNode("image_height")
-    size = (int(w.real()), int(h.real())) if not (w.empty() or h.empty()) else None
-    m = fs.getNode("distortion_model")
-    model = m.string() if not m.empty() else "opencv"
-    return size, model or "opencv"
+    if w.empty() and h.empty():
+        return None
+    if w.empty() or h.empty():
+        raise ValueError(f"{path} has only one of image_width and image_height")
+    if not all(n.isInt() or n.isReal() for n in (w, h)):
+        raise ValueError(f"{path}: image_width and image_height must be numbers")
+    size = (w.real(), h.real())
+    if not all(np.isfinite(s) and s > 0 and s == int(s) for s in size):
+        raise ValueError(f"{path}: image_width and image_height must be positive integers, got "
+                         f"{size}")
+    return int(size[0]), int(size[1])
+
+
+def _model(fs, path):
+    node, flag = fs.getNode("distortion_model"), fs.getNode("fisheye_model")
+    model = None
+    if not node.empty():
+        if not node.isString():
+            raise ValueError(f"{path}: distortion_model must be a name ({', '.join(MODELS)})")
+        name = node.string()
+        model = MODEL_ALIASES.get(name.lower(), name.lower())
+        if model not in MODELS:
+            raise ValueError(f"{path}: distortion_model {name!r} is not one this reader knows ("
+                             f"{', '.join(MODELS + tuple(MODEL_ALIASES))})")
+    if not flag.empty():
+        fisheye = "fisheye" if flag.real() else "opencv"
+        if model is not None and model != fisheye:
+            raise ValueError(f"{path}: distortion_model {model!r} and fisheye_model "
+                             f"{int(flag.real())} disagree")
+        model = fisheye
+    return model or "opencv"
+
+
+def _camera(fs, path, suffix="", hint=""):
+    from diffcam.projection import camera_from_opencv
+
+    K = _mat(fs, "camera_matrix" + suffix, path, hint=hint)
+    D = _mat(fs, "distortion_coefficients" + suffix, path, required=False)
+    if K.size == 9:
+        K = K.reshape(3, 3)  # (a plain list of 9 numbers, row by row)
+    model = _model(fs, path)
+    try:
+        camera = camera_from_opencv(K, np.zeros(0) if D is None or D.size == 0 else D, model=model)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
+    return camera, K
 
 
 def read_camera_yaml(path):
-    """Read a camera file into `(camera, image_size)`: a diffcam `Camera` and `(width, height)`.
-
-    Also reads the `camera_matrix`/`distortion_coefficients` of files written by OpenCV's samples.
-    """
-    import cv2
-
-    from diffcam.projection import camera_from_opencv
-
-    if not os.path.exists(path):
-        raise FileNotFoundError(path)
-    fs = _fs(path, cv2.FILE_STORAGE_READ)
+    """Read a camera file into `(camera, image_size)`: a diffcam `Camera` and `(width, height)` (None
+    when the file has no image size). Reads the files `write_camera_yaml` and OpenCV's calibration
+    samples write, and ROS `camera_info` YAML (see the module docstring)."""
+    fs = _open_read(path)
     try:
-        K = _mat(fs, "camera_matrix")
-        D = _mat(fs, "distortion_coefficients", required=False)
-        size, model = _size_and_model(fs)
+        hint = "" if fs.getNode("camera_matrix_left").empty() else (
+            " (it holds a rig: read it with read_stereo_yaml)")
+        camera, _ = _camera(fs, path, hint=hint)
+        size = _size(fs, path)
     finally:
         fs.release()
-    D = np.zeros(0) if D is None else D.reshape(-1)
-    return camera_from_opencv(K, D, model=model), size
+    return camera, size
 
 
 def read_stereo_yaml(path) -> dict:
-    """Read a rig file: `{"camera_left", "camera_right", "R", "T", "E", "F", "image_size"}`."""
-    import cv2
+    """Read a rig file: `{"camera_left", "camera_right", "R", "T", "E", "F", "image_size"}`.
 
-    from diffcam.projection import camera_from_opencv
+    R must be a rotation and T 3 numbers; E and F, where the file lacks them, are computed from the
+    rig (`E = [T]_x R`, `F = K_r^-T E K_l^-1` with `F[2, 2] = 1`, as `stereo_calibrate` reports).
+    """
+    from .stereo_calibrate import essential_fundamental
 
-    if not os.path.exists(path):
-        raise FileNotFoundError(path)
-    fs = _fs(path, cv2.FILE_STORAGE_READ)
+    fs = _open_read(path)
     try:
-        out = {k: _mat(fs, k) for k in ("R", "T", "E", "F")}
-        out["T"] = out["T"].reshape(3)
-        size, model = _size_and_model(fs)
-        for side in ("left", "right"):
-            K = _mat(fs, f"camera_matrix_{side}")
-            D = _mat(fs, f"distortion_coefficients_{side}", required=False)
-            D = np.zeros(0) if D is None else D.reshape(-1)
-            out[f"camera_{side}"] = camera_from_opencv(K, D, model=model)
+        hint = "" if fs.getNode("camera_matrix").empty() else (
+            " (it holds one camera: read it with read_camera_yaml)")
+        (cam_l, K_l), (cam_r, K_r) = (_camera(fs, path, f"_{s}", hint) for s in ("left", "right"))
+        R, T = _checked_rig(_mat(fs, "R", path, hint=hint), _mat(fs, "T", path, hint=hint),
+                           f"{path}: ")
+        E, F = _mat(fs, "E", path, required=False), _mat(fs, "F", path, required=False)
+        size = _size(fs, path)
     finally:
         fs.release()
-    out["image_size"] = size
-    return out
+    if E is None or F is None:
+        E0, F0 = essential_fundamental(R, T, K_l, K_r)
+        E, F = E0 if E is None else E, F0 if F is None else F
+    for name, m in (("E", E), ("F", F)):
+        if m.shape != (3, 3) or not np.all(np.isfinite(m)):
+            raise ValueError(f"{path}: {name} must be a finite 3 x 3 matrix, got {m.tolist()}")
+    return dict(camera_left=cam_l, camera_right=cam_r, R=R, T=T, E=E, F=F, image_size=size)
