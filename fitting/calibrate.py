@@ -4,7 +4,8 @@
 the Schur-complement Levenberg-Marquardt of `fitting.lm` on the diffcam projection model
 (`diffcam.Camera`), in float64. OpenCV is never called to produce the answer. The tilted-sensor
 model (opencv14) is refined from two starts, Zhang's and OpenCV's (the principal point at the image
-centre), and the lower cost is kept (`second_start`).
+centre), and the lower cost is kept; so is a fisheye camera whose standard start cannot be
+evaluated, from Zhang's pinhole closed form (`second_start`).
 
 Parameter layout of the shared (intrinsic) block, fixed for each distortion model:
 `[fx, fy, cx, cy, skew, d_1 .. d_k]` with the distortion coefficients in OpenCV's order
@@ -662,9 +663,11 @@ def _camera_matrix_from(a, tie):
 
 
 def _initial_shared(model: CameraModel, tie, fixed, obj, img, X, uv, w, image_size, camera_matrix,
-                    dist_coeffs, centre=False):
+                    dist_coeffs, start=None):
     """Initial shared vector and poses: Zhang (or the fisheye guess), or the caller's camera.
-    `centre`: Zhang's closed form with the principal point at the image centre (OpenCV's start)."""
+    `start` (`second_start`): `"centre"`, Zhang's closed form with the principal point at the image
+    centre (OpenCV's start); `"pinhole"`, for the fisheye model, the camera matrix of Zhang's
+    (pinhole) closed form instead of the standard guess."""
     xy, plane_T = zhang.plane_frames(obj)
     if plane_T is None:
         xy = X[..., :2]  # Z = 0 targets: the plane is the target's own
@@ -675,18 +678,25 @@ def _initial_shared(model: CameraModel, tie, fixed, obj, img, X, uv, w, image_si
         held = "fx" if tie else " and ".join(x for x in ("fx", "fy") if x in fixed)  # (tie: fy / fx)
         raise ValueError(f"fixing {held} needs an initial camera_matrix (without one it would be "
                          "held at the rough initial estimate)")
+    closed_form = dict(skew="skew" not in fixed, aspect_ratio=1.0 if tie else None,
+                       fixed_pp=start == "centre" or bool({"cx", "cy"} & fixed))
+    check_tilt = not {"fx", "fy"} <= fixed
     if camera_matrix is not None:
         K0 = _camera_matrix_guess(camera_matrix)
         mode = "given"
-        cfg = dict(K=K0, fisheye=model.model == "fisheye", check_tilt=not {"fx", "fy"} <= fixed)
+        cfg = dict(K=K0, fisheye=model.model == "fisheye", check_tilt=check_tilt)
+    elif model.model == "fisheye" and start == "pinhole":
+        K0 = zhang.initial_guess("zhang", xy, uv, w, image_size, plane_T=plane_T, **closed_form).K
+        mode = "given"
+        cfg = dict(K=K0, fisheye=True, check_tilt=check_tilt)
     elif model.model == "fisheye":
         mode = "fisheye"
-        cfg = dict(check_tilt=not {"fx", "fy"} <= fixed)
+        cfg = dict(check_tilt=check_tilt)
     else:
         mode = "zhang"
-        cfg = dict(skew="skew" not in fixed, fixed_pp=centre or bool({"cx", "cy"} & fixed),
-                   aspect_ratio=1.0 if tie else None)
+        cfg = closed_form
     K0, poses, method = zhang.initial_guess(mode, xy, uv, w, image_size, plane_T=plane_T, **cfg)
+    method = {"centre": zhang.CENTRE_START, "pinhole": PINHOLE_START}.get(start, method)
     a0 = np.zeros(model.n)
     a0[0] = K0[0, 0]
     a0[1] = K0[1, 1] / K0[0, 0] if tie else K0[1, 1]
@@ -699,22 +709,37 @@ def _initial_shared(model: CameraModel, tie, fixed, obj, img, X, uv, w, image_si
 
 
 TWO_STARTS_NOTE = "Zhang's and the image centre's principal point"
+PINHOLE_START = "Zhang's pinhole closed form (the fisheye standard guess's start was not finite)"
 
 
-def second_start(model: CameraModel, fixed, camera_matrix) -> bool:
-    """Whether `calibrate_camera` also starts from the image centre's principal point (OpenCV's
-    start) and keeps the solution of lower cost: for the tilted-sensor model (opencv14) with a free
-    tilt and principal point and no initial camera matrix. A sensor tilt moves the image much as a
-    principal-point shift does, so the two are nearly degenerate, and which of the near-equal minima
-    the refinement reaches depends on the start: on Bouguet's 13 left views Zhang's start alone
-    ends at rms 0.18124 px (cx 366, 709 iterations), the centre's at OpenCV's 0.17862 (cx 209, 112
-    iterations). On his right views both end "not determined" (rcond below 1e-15), the centre's
-    lower, and below OpenCV's 0.18394 px. The other models reach the same minimum from either
-    start (Bouguet's views, left and right), so they run once. (`iterations` is the kept run's.)"""
+def second_start(model: CameraModel, fixed, camera_matrix, sol) -> str | None:
+    """The second start `calibrate_camera` refines from after the first gave `sol` (None: none), of
+    which it keeps the solution of lower cost. Only without an initial camera matrix:
+
+    - `"centre"`, for the tilted-sensor model (opencv14) with a free tilt and principal point: the
+      image centre's principal point (OpenCV's start). A sensor tilt moves the image much as a
+      principal-point shift does, so the two are nearly degenerate, and which of the near-equal
+      minima the refinement reaches depends on the start: on Bouguet's 13 left views Zhang's start
+      alone ends at rms 0.18124 px (cx 366, 709 iterations), the centre's at OpenCV's 0.17862 (cx
+      209, 112 iterations). On his right views both end "not determined" (rcond below 1e-15), the
+      centre's lower, and below OpenCV's 0.18394 px. The other models reach the same minimum from
+      either start (Bouguet's views, left and right), so they run once.
+    - `"pinhole"`, for the fisheye model when the standard guess (f = max(w, h) / pi) could not be
+      evaluated: the camera matrix of Zhang's pinhole closed form. A lens of long focal length
+      (f = 800 px on a 640 x 480 image, say) puts corners beyond 90 degrees under that guess, and
+      the poses from their homographies put the board behind the camera.
+
+    (`iterations` is the kept run's.)"""
+    if camera_matrix is not None:
+        return None
     # (A fixed principal point or tilt has one start; free skew has no closed form with a fixed
     # principal point.)
-    return (model.model == "opencv" and model.nd == 14 and camera_matrix is None
-            and not ({"cx", "cy", "tau_x", "tau_y"} & fixed) and "skew" in fixed)
+    if (model.model == "opencv" and model.nd == 14 and not ({"cx", "cy", "tau_x", "tau_y"} & fixed)
+            and "skew" in fixed):
+        return "centre"
+    if model.model == "fisheye" and (int(sol.stop) == lm.NONFINITE or not np.isfinite(sol.cost)):
+        return "pinhole"
+    return None
 
 
 def holds_focal(fixed, tie) -> bool:
@@ -812,7 +837,8 @@ def calibrate_camera(
       set is stable (at most 5 rounds; each round judges every corner at the current solution, so one
       rejected earlier comes back once it fits). A view left with fewer than 4 corners is an error.
     - `camera_matrix`, `dist_coeffs`: an initial guess (OpenCV's CALIB_USE_INTRINSIC_GUESS). Without
-      one, the opencv14 model is refined from two starts (`second_start`), which doubles its time.
+      one, the opencv14 model is refined from two starts (`second_start`), which doubles its time,
+      and a fisheye camera whose standard start cannot be evaluated from a second one.
     - `max_iter`, `xtol`, `ftol`, `gtol`, `sigma_tol`: the Levenberg-Marquardt stopping criteria
       (`fitting.lm`): at most `max_iter` iterations; stop on a relative step below `xtol`, a
       relative cost decrease below `ftol`, a scaled gradient below `gtol`, or when the next step
@@ -845,13 +871,18 @@ def calibrate_camera(
         model, a, p, data, w, mask=mask, loss=loss, loss_scale=loss_scale, max_iter=max_iter,
         xtol=xtol, ftol=ftol, gtol=gtol, sigma_tol=sigma_tol)
     sol = solve(a0, poses0, w)
-    if second_start(model, fixed, camera_matrix):
-        a1, poses1, K1, _ = _initial_shared(model, tie, fixed, obj, img, X, uv, w, size, None,
-                                            dist_coeffs, centre=True)
-        sol1 = solve(a1, poses1, w)
-        if float(sol1.cost) < float(sol.cost) or not np.isfinite(sol.cost):
-            sol, K0, method = sol1, K1, zhang.CENTRE_START
-        method += f" (the lower cost of two starts: {TWO_STARTS_NOTE})"
+    start = second_start(model, fixed, camera_matrix, sol)
+    if start is not None:
+        try:
+            a1, poses1, K1, method1 = _initial_shared(model, tie, fixed, obj, img, X, uv, w, size,
+                                                      None, dist_coeffs, start)
+        except zhang.DegenerateViewsError:  # (the pinhole closed form on a wide fisheye lens)
+            a1 = None
+        sol1 = None if a1 is None else solve(a1, poses1, w)
+        if sol1 is not None and (float(sol1.cost) < float(sol.cost) or not np.isfinite(sol.cost)):
+            sol, K0, method = sol1, K1, method1
+        if start == "centre":
+            method += f" (the lower cost of two starts: {TWO_STARTS_NOTE})"
     rejected: list = []
     if reject_outliers is not None:
         sol, w, out = reject_loop(solve, sol, w, reject_outliers)

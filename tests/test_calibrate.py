@@ -20,7 +20,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fitting import calibrate, lm
-from fitting.calibrate import calibrate_camera
+from fitting.calibrate import PINHOLE_START, calibrate_camera
 from fitting.zhang import (
     DegenerateViewsError,
     dlt_homographies,
@@ -637,18 +637,22 @@ def test_pinhole_without_distortion_matches_opencv():
     assert np.all(res.std_intrinsics[:4] > 0)
 
 
-def test_fisheye_matches_opencv_fisheye_calibrate():
+@pytest.mark.parametrize("f, depth, seed", [(420.0, 300.0, 3), (800.0, 450.0, 4)])
+def test_fisheye_matches_opencv_fisheye_calibrate(f, depth, seed):
     # A fisheye lens (Kannala-Brandt k1..k4) on 13 synthetic views, 0.2 px noise: the same minimum as
     # cv2.fisheye.calibrate (skew fixed, extrinsics recomputed) from diffcam's own initialisation
-    # (sigma_tol off: at the minimum, as OpenCV runs with tight criteria).
-    K = np.array([[420.0, 0.0, 322.0], [0.0, 418.0, 236.0], [0.0, 0.0, 1.0]])
+    # (sigma_tol off: at the minimum, as OpenCV runs with tight criteria). With f = 800 px the
+    # standard start (f = max(w, h) / pi = 204) puts corners beyond 90 degrees and the board behind
+    # the camera in some views (here, in 3 of 18 seeds and depths tried): that start is not finite,
+    # and Zhang's pinhole closed form starts it instead.
+    K = np.array([[f, 0.0, 322.0], [0.0, f - 2, 236.0], [0.0, 0.0, 1.0]])
     D = np.array([0.05, -0.02, 0.01, -0.004])
-    rng = np.random.default_rng(3)
+    rng = np.random.default_rng(seed)
     X = board()
     obj, img = [], []
     while len(obj) < N_VIEWS:
         r = rng.normal(size=3) * 0.5
-        t = np.array([rng.uniform(-100, 100), rng.uniform(-80, 80), rng.uniform(300, 600)])
+        t = np.array([rng.uniform(-100, 100), rng.uniform(-80, 80), rng.uniform(depth, 2 * depth)])
         t = t - cv2.Rodrigues(r)[0] @ X.mean(0)
         p = cv2.fisheye.projectPoints(X[None], r, t, K, D)[0][0]
         if p.min() < 5 or p[:, 0].max() > SIZE[0] - 5 or p[:, 1].max() > SIZE[1] - 5:
@@ -657,6 +661,7 @@ def test_fisheye_matches_opencv_fisheye_calibrate():
         img.append((p + rng.normal(size=p.shape) * 0.2).astype(np.float32).astype(float))
     res = calibrate_camera(obj, img, SIZE, distortion="fisheye", sigma_tol=0.0)
     assert res.converged, res.reason
+    assert (res.init_method == PINHOLE_START) == (f == 800.0), res.init_method
     flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
     rms, K2, D2, _, _ = cv2.fisheye.calibrate([x[None].astype(np.float32) for x in obj],
                                               [x[None].astype(np.float32) for x in img], SIZE, None,
