@@ -395,7 +395,7 @@ def check_views(object_points, image_points, name="image_points"):
         counts = [(len(o), len(p)) for o, p in zip(obj, img)]
     for i, (no, ni) in enumerate(counts):
         if no != ni:
-            raise ValueError(f"view {i}: {no} object points but {ni} image points")
+            raise ValueError(f"view {i}: {no} object points but {ni} points in {name}")
         if no < 4:
             raise ValueError(f"view {i}: {no} points; each view needs at least 4")
     return obj, img
@@ -429,6 +429,7 @@ def check_in_image(img, size, name="image_points"):
             f"every image point lies within {largest:.3g} px of the origin of a {size[0]} x "
             f"{size[1]} image: is image_size (width, height) in pixels, as the corners are?")
     if largest <= limit:
+        _check_not_swapped(views, size)
         return
     for i, p in enumerate(img):
         far = np.flatnonzero(np.max(np.abs(p), axis=1) > limit)
@@ -437,6 +438,24 @@ def check_in_image(img, size, name="image_points"):
                 f"{name}[{i}] has points far outside the {size[0]} x {size[1]} image (at "
                 f"{np.abs(p[far[0]]).max():.3g} px, points {far.tolist()[:10]}): are the "
                 "corners in pixels, and image_size (width, height)?")
+
+
+SWAP_MARGIN = 0.05  # image points this fraction of the size beyond an edge are outside the image
+
+
+def _check_not_swapped(views, size):
+    """Image points outside the image that fit it with width and height swapped: `image_size` given
+    as (height, width)."""
+    w, h = size
+    if w == h:
+        return
+    u = max(float(np.max(v[..., 0])) for v in views)
+    v = max(float(np.max(v[..., 1])) for v in views)
+    m = SWAP_MARGIN * max(size)
+    if (u > w + m or v > h + m) and u <= h + m and v <= w + m:
+        raise ValueError(
+            f"image points reach ({u:.0f}, {v:.0f}), outside the {w} x {h} image but inside a {h} x "
+            f"{w} one: image_size must be (width, height)")
 
 
 def view_counts(obj) -> list[int]:
@@ -493,7 +512,8 @@ class CalibrationResult:
       `full_covariance()` gives the covariance of every parameter (shared block, then the poses).
     - `sigma`: the estimated per-coordinate noise (px).
     - `converged`, `reason`, `iterations`: the solver's verdict and stop reason.
-    - `residuals`: per view `(n_i, 2)` projected minus observed; `inliers`: per view bool masks;
+    - `residuals`: per view `(n_i, 2)` projected minus observed (rejected corners' too, at the
+      solution that left them out); `inliers`: per view bool masks;
       `rejected`: `(view, corner)` pairs removed by outlier rejection.
     """
 
@@ -601,6 +621,15 @@ def verdict(sol, rcond, dof):
                        "parameters), or the solver stopped far from a minimum (wrong corners, a "
                        "poor initial camera_matrix)")
     return stop in lm.CONVERGED_CODES, lm.stop_message(stop)
+
+
+def focal_verdict(converged, reason, K, camera=""):
+    """`verdict`'s `(converged, reason)`, not converged where a focal length of `K` came out <= 0
+    (the data fit a camera turned half a turn just as well: a start 180 degrees off)."""
+    if converged and not (K[0, 0] > 0 and K[1, 1] > 0):
+        return False, (f"not converged: the {camera}focal lengths came out negative (fx = "
+                       f"{K[0, 0]:.6g}, fy = {K[1, 1]:.6g}), the start was half a turn off")
+    return converged, reason
 
 
 def _schur_cov(U, V, W, mask, s2, parts=None):
@@ -870,6 +899,7 @@ def calibrate_camera(
     solve = lambda a, p, w, sigma_tol=sigma_tol, max_iter=max_iter: lm.structured_lm(
         model, a, p, data, w, mask=mask, loss=loss, loss_scale=loss_scale, max_iter=max_iter,
         xtol=xtol, ftol=ftol, gtol=gtol, sigma_tol=sigma_tol)
+    w0 = w
     sol = solve(a0, poses0, w)
     start = second_start(model, fixed, camera_matrix, sol)
     if start is not None:
@@ -889,7 +919,8 @@ def calibrate_camera(
         rejected = [(int(i), int(j)) for i, j in zip(*np.nonzero(out))]
     sol, parts = settle_sigma_tol(lambda a, p, s, m: solve(a, p, w, s, m), sol, mask, max_iter)
     return _mono_result(model, tie, names, mask, sol, w, counts, size, distortion,
-                        loss, loss_scale, rejected, K0, method, parts)
+                        loss, loss_scale, rejected, K0, method, parts,
+                        all_residuals(solve, sol, w, w0))
 
 
 OUTLIER_ROUNDS = 5  # reject_outliers: at most this many rounds of rejection and re-solve
@@ -910,6 +941,12 @@ def reject_loop(solve, sol, w0, k, cameras=1):
         w = w_new
         sol = solve(sol.shared, sol.views, w)
     return sol, w, (w0 > 0) & ~(w > 0)
+
+
+def all_residuals(solve, sol, w, w0):
+    """The residuals of every corner of `w0` at `sol` (the solver's are 0 where `w` is: the
+    corners that rejection removed), one evaluation, or None where `w` is `w0`."""
+    return None if w is w0 else np.asarray(solve(sol.shared, sol.views, w0, max_iter=0).residuals)
 
 
 def reject_step(residuals, w, w0, k, cameras=1):
@@ -965,7 +1002,7 @@ def settle_sigma_tol(solve, sol, mask, max_iter):
 
 
 def _mono_result(model, tie, names, mask, sol, w, counts, size, distortion, loss, loss_scale,
-                 rejected, K0, method, parts):
+                 rejected, K0, method, parts, e_all=None):
     a = np.asarray(sol.shared)
     poses = np.asarray(sol.views)
     e = np.asarray(sol.residuals)
@@ -990,6 +1027,8 @@ def _mono_result(model, tie, names, mask, sol, w, counts, size, distortion, loss
     cov_p = pose_covariance(Vinv, W, mask, cov, s2)
     std_ext = np.sqrt(np.clip(np.diagonal(cov_p, axis1=1, axis2=2), 0, None))
     K = _camera_matrix_from(a, tie)
+    converged, reason = focal_verdict(converged, reason, K)
+    e = e if e_all is None else e_all  # (rejected corners' too)
     if min(counts) == e.shape[1]:  # every view has the padded count: rows, without a slice each
         residuals, inliers = list(e), list(used)
     else:

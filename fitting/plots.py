@@ -37,7 +37,9 @@ def plot_residuals(result, image_points, path=None, *, scale: float | None = Non
     w, h = result.image_size
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(13, 5), gridspec_kw={"width_ratios": [3, 2]})
     res = [np.asarray(r) for r in result.residuals]
-    big = max(float(np.max(np.linalg.norm(r, axis=1))) for r in res) if res else 1.0
+    # (The inliers' largest: a rejected corner's residual, drawn as a cross, does not set the scale.)
+    big = max((float(np.max(np.linalg.norm(r[inl], axis=1))) for r, inl in zip(res, result.inliers)
+               if np.any(inl)), default=1.0)
     s = scale if scale is not None else 0.1 * w / max(big, 1e-12)
     cmap = plt.get_cmap("tab20")
     for i, (p, r, inl) in enumerate(zip(image_points, res, result.inliers, strict=True)):

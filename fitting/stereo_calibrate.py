@@ -26,10 +26,12 @@ from .calibrate import (
     _image_size,
     _layout,
     _schur_cov,
+    all_residuals,
     calibrate_camera,
     check_in_image,
     check_reject,
     check_views,
+    focal_verdict,
     names_tuple,
     pad_views,
     pose_covariance,
@@ -71,9 +73,10 @@ class StereoCalibrationResult:
     (V x 2: left, right RMS per view, as `cv2.stereoCalibrate`'s perViewErrors); 1-sigma values
     `std_intrinsics_left/right` (OpenCV's 18-entry order), `std_om`, `std_T`, `std_extrinsics`,
     `std_skew_left/right` (0 when the skew is fixed, as by default); `covariance` of the shared
-    block (`param_names` order); `converged`, `reason`, `iterations`; `residuals_left/right` and
-    `inliers_left/right` per view; `rejected`: `(view, corner, "left" | "right")` removed by
-    outlier rejection.
+    block (`param_names` order); `converged`, `reason`, `iterations`; `residuals_left/right` (rejected
+    corners' too, at the solution that left them out) and `inliers_left/right` per view;
+    `rejected`: `(view, corner, "left" | "right")` removed by outlier rejection. `T` is `(3,)`:
+    `T.reshape(3, 1)` for OpenCV functions that take a column (`cv2.stereoRectify`).
     """
 
     rms: float
@@ -229,11 +232,14 @@ def stereo_calibrate(
         Kl, Dl = mono_l.camera_matrix, mono_l.dist_coeffs
         Kr, Dr = mono_r.camera_matrix, mono_r.dist_coeffs
         mask_cam = mask
-    # Rig from the per-view relative poses: the median is robust to a view with a poor pose.
+    # Rig from the per-view relative poses: the median is robust to a view with a poor pose. That of
+    # the rotation matrices' entries, projected onto SO(3): near a half turn (a camera mounted
+    # upside down), rotation vectors of the same rotation point both ways, and their median was a
+    # start 180 degrees off, which the refinement absorbed into negative focal lengths.
     Rl = zhang.rotation_np(mono_l.rvecs)
     Rr = zhang.rotation_np(mono_r.rvecs)
     Rrel = Rr @ np.swapaxes(Rl, -1, -2)
-    om = np.median(zhang.rodrigues_np(Rrel), axis=0)
+    om = zhang.nearest_rotation_vectors(np.median(Rrel, axis=0)[None])[0]
     T = np.median(mono_r.tvecs - np.einsum("ij,vj->vi", zhang.rotation_np(om), mono_l.tvecs), 0)
     a0 = np.concatenate([_shared_from(Kl, Dl, model, tie), _shared_from(Kr, Dr, model, tie), om, T])
     full_mask = np.concatenate([mask_cam, mask_cam, np.ones(6)])
@@ -247,6 +253,7 @@ def stereo_calibrate(
     solve = lambda a, p, w, sigma_tol=sigma_tol, max_iter=max_iter: lm.structured_lm(
         smodel, a, p, data, w, mask=full_mask, loss=loss, loss_scale=loss_scale, max_iter=max_iter,
         xtol=xtol, ftol=ftol, gtol=gtol, sigma_tol=sigma_tol)
+    w0 = w
     sol = solve(a0, poses0, w)
     P = X.shape[1]
     rejected: list = []
@@ -286,10 +293,18 @@ def stereo_calibrate(
     cov_p = pose_covariance(Vinv, sol.W, full_mask, cov, s2)
     K_l = _camera_matrix_from(a[:n], tie)
     K_r = _camera_matrix_from(a[n:2 * n], tie)
+    converged, reason = focal_verdict(converged, reason, K_l, "left camera's ")
+    converged, reason = focal_verdict(converged, reason, K_r, "right camera's ")
+    for side, m in (("left", mono_l), ("right", mono_r)):
+        if not np.isfinite(m.rms):  # (then the rig's start, and the rig, are not finite either)
+            converged, reason = False, f"the {side} camera's own calibration failed: {m.reason}"
+            break
     om, T = a[2 * n:2 * n + 3], a[2 * n + 3:]
     R = zhang.rotation_np(om)
     E, F = essential_fundamental(R, T, K_l, K_r)
     counts = view_counts(obj)
+    e_all = all_residuals(solve, sol, w, w0)  # (rejected corners' too)
+    e_all = e if e_all is None else e_all
     pnames = tuple(f"left.{x}" for x in names) + tuple(f"right.{x}" for x in names) + (
         "om_x", "om_y", "om_z", "T_x", "T_y", "T_z")
     return StereoCalibrationResult(
@@ -302,8 +317,8 @@ def stereo_calibrate(
         std_extrinsics=np.sqrt(np.clip(np.diagonal(cov_p, axis1=1, axis2=2), 0, None)),
         covariance=cov, param_names=pnames, sigma=float(np.sqrt(s2)), converged=converged,
         reason=reason, iterations=int(sol.iterations), image_size=size, distortion=distortion,
-        residuals_left=[e[i, :c] for i, c in enumerate(counts)],
-        residuals_right=[e[i, P:P + c] for i, c in enumerate(counts)],
+        residuals_left=[e_all[i, :c] for i, c in enumerate(counts)],
+        residuals_right=[e_all[i, P:P + c] for i, c in enumerate(counts)],
         std_skew_left=float(std_l[4]), std_skew_right=float(std_r[4]), rejected=rejected,
         inliers_left=[used[i, :c] for i, c in enumerate(counts)],
         inliers_right=[used[i, P:P + c] for i, c in enumerate(counts)])

@@ -181,7 +181,7 @@ def test_array_inputs_match_lists_and_bad_arrays_are_named(views):
     bad[4, 7, 1] = np.inf
     with pytest.raises(ValueError, match=r"image_points\[4\] contains non-finite .* points \[7\]"):
         calibrate_camera(np.stack(obj), bad, SIZE)
-    with pytest.raises(ValueError, match="view 0: 54 object points but 50 image points"):
+    with pytest.raises(ValueError, match="view 0: 54 object points but 50 points in image_points"):
         calibrate_camera(np.stack(obj), np.stack(img)[:, :50], SIZE)
     with pytest.raises(ValueError, match="at least 4"):
         calibrate_camera(np.stack(obj)[:, :3], np.stack(img)[:, :3], SIZE)
@@ -380,6 +380,9 @@ def test_bad_input():
         calibrate_camera(obj[:1], img[:1], SIZE)  # Zhang needs >= 2 views (zero skew)
     with pytest.raises(ValueError, match="image_size"):
         calibrate_camera(obj, img, (0, 480))
+    # (height, width): corners outside the image that fit it turned (OpenCV calibrates on).
+    with pytest.raises(ValueError, match=r"inside a 640 x 480 one: image_size must be \(width"):
+        calibrate_camera(obj, img, SIZE[::-1])
     with pytest.raises(ValueError, match="sigma_tol"):
         calibrate_camera(obj, img, SIZE, sigma_tol=-1e-3)
     # A view whose corners are one row of the board (collinear): the closed form names it.
@@ -531,6 +534,8 @@ def test_robust_loss_and_outlier_rejection(views):
     # Dropping 5 % of the corners moves the estimate by a fraction of its sigma.
     assert abs(rej.camera_matrix[0, 0] - fx) < rej.std_intrinsics[0]
     assert not rej.inliers[flat[pick[0]][0]][flat[pick[0]][1]]
+    # A rejected corner's residual is its error at the solution that left it out (20 px), not 0.
+    assert all(np.linalg.norm(rej.residuals[v][j]) > 15 for v, j in truth)
     assert abs(rej.rms - clean.rms) < 0.05
     # A whole view that fits nothing loses every corner: a clear error naming it, not a singular
     # pose block (numpy's LinAlgError before).

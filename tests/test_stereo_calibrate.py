@@ -113,39 +113,53 @@ def test_outlier_rejection(bouguet):
     # the few that are rejected on their own (about 7 % of Bouguet's corners at 3 sigma: with a
     # rejection in both cameras, all 20 would go).
     assert all(not inliers[cam][v][j] for v, j, cam in truth)
+    residuals = {"left": res.residuals_left, "right": res.residuals_right}
+    assert all(np.linalg.norm(residuals[cam][v][j]) > 10 for v, j, cam in truth)  # (15 px off)
     kept = sum(bool(inliers[other[cam]][v][j]) for v, j, cam in truth)
     assert kept >= 16, kept
+
+
+KR = np.array([[790.0, 0, 325.0], [0, 785.0, 240.0], [0, 0, 1]])
+DR = np.array([-0.22, 0.08, -0.0008, 0.0006, 0.0])
+
+
+def _rig(om, T, seed=11, n=13, noise=None):
+    """Left and right corners of a 9 x 6 board in `n` views of a synthetic rig (left: K_TRUE, D_TRUE;
+    right: KR, DR), every corner inside both images: noise-free, or with `noise` px drawn as each
+    view is accepted."""
+    Rr = cv2.Rodrigues(np.asarray(om, float))[0]
+    X = board()
+    inside = lambda p: p.min() >= 5 and p[:, 0].max() <= SIZE[0] - 5 and p[:, 1].max() <= SIZE[1] - 5
+    rng = np.random.default_rng(seed)
+    clean = []
+    while len(clean) < n:
+        r = rng.normal(size=3) * 0.35
+        t = np.array([rng.uniform(-30, 130), rng.uniform(-60, 60), rng.uniform(450, 800)])
+        R = cv2.Rodrigues(r)[0]
+        t = t - R @ X.mean(0)
+        pl = cv2.projectPoints(X, r, t, K_TRUE, D_TRUE)[0][:, 0]
+        pr = cv2.projectPoints(X, cv2.Rodrigues(Rr @ R)[0], Rr @ t + T, KR, DR)[0][:, 0]
+        if inside(pl) and inside(pr):
+            if noise is not None:
+                pl, pr = (p + rng.normal(size=p.shape) * noise for p in (pl, pr))
+            clean.append((pl, pr))
+    return [X] * n, clean
+
+
+def _noisy(clean, seed):
+    rng = np.random.default_rng(seed)
+    draw = lambda p: (p + rng.normal(size=p.shape) * 0.2).astype(np.float32).astype(float)
+    return [draw(pl) for pl, _ in clean], [draw(pr) for _, pr in clean]
 
 
 def test_monte_carlo_sigma_is_honest():
     # 200 noise draws (0.2 px) on a fixed synthetic rig of 13 views, the Bouguet fixture's shape (no
     # second compilation): the empirical spread of each camera's fx, cx and k1 and of the rig's T
     # and rotation vector must match the mean reported 1-sigma. (1000 draws gave 0.96-1.04.)
-    KL, DL = K_TRUE, D_TRUE
-    KR = np.array([[790.0, 0, 325.0], [0, 785.0, 240.0], [0, 0, 1]])
-    DR = np.array([-0.22, 0.08, -0.0008, 0.0006, 0.0])
-    om, T = np.deg2rad([1.5, -3.0, 0.8]), np.array([-100.0, 2.0, 3.0])
-    Rr = cv2.Rodrigues(om)[0]
-    X = board()
-    inside = lambda p: p.min() >= 5 and p[:, 0].max() <= SIZE[0] - 5 and p[:, 1].max() <= SIZE[1] - 5
-    rng = np.random.default_rng(11)
-    clean = []
-    while len(clean) < 13:
-        r = rng.normal(size=3) * 0.35
-        t = np.array([rng.uniform(-30, 130), rng.uniform(-60, 60), rng.uniform(450, 800)])
-        R = cv2.Rodrigues(r)[0]
-        t = t - R @ X.mean(0)
-        pl = cv2.projectPoints(X, r, t, KL, DL)[0][:, 0]
-        pr = cv2.projectPoints(X, cv2.Rodrigues(Rr @ R)[0], Rr @ t + T, KR, DR)[0][:, 0]
-        if inside(pl) and inside(pr):
-            clean.append((pl, pr))
-    obj = [X] * 13
+    obj, clean = _rig(np.deg2rad([1.5, -3.0, 0.8]), np.array([-100.0, 2.0, 3.0]))
     est, std = [], []
     for k in range(200):
-        noisy = np.random.default_rng(5000 + k)
-        draw = lambda p: (p + noisy.normal(size=p.shape) * 0.2).astype(np.float32).astype(float)
-        res = stereo_calibrate(obj, [draw(pl) for pl, _ in clean], [draw(pr) for _, pr in clean],
-                               SIZE, fix=("k3",))
+        res = stereo_calibrate(obj, *_noisy(clean, 5000 + k), SIZE, fix=("k3",))
         assert res.converged, res.reason
         sl, sr = res.std_intrinsics_left, res.std_intrinsics_right
         est.append(np.r_[res.camera_matrix_left[0, [0, 2]], res.dist_coeffs_left[0],
@@ -154,3 +168,19 @@ def test_monte_carlo_sigma_is_honest():
     ratio = np.std(est, axis=0, ddof=1) / np.mean(std, axis=0)
     print("empirical / reported sigma (fx, cx, k1 left and right, T, om):", ratio)
     assert np.all((ratio > 0.8) & (ratio < 1.25)), ratio
+
+
+def test_camera_upside_down():
+    # The right camera turned half a turn about its axis: the per-view rotation vectors of the rig
+    # point both ways (+-pi), and the median of their components was a start 180 degrees off, which
+    # the refinement absorbed into negative focal lengths (fx = -791, "converged"; OpenCV gives the
+    # same). The median of the rotation matrices is not fooled.
+    om, T = np.array([0.0, 0.0, np.pi]), np.array([-100.0, 0.0, 0.0])
+    obj, views = _rig(om, T, seed=8, n=12, noise=0.2)  # (a rig where the components' signs split)
+    f32 = lambda p: p.astype(np.float32).astype(float)
+    res = stereo_calibrate(obj, [f32(pl) for pl, _ in views], [f32(pr) for _, pr in views], SIZE,
+                           fix=("k3",))
+    assert res.converged, res.reason
+    angle = np.linalg.norm(cv2.Rodrigues(res.R @ cv2.Rodrigues(om)[0].T)[0])
+    assert angle < 1e-2 and np.linalg.norm(res.T - T) < 3.0, (angle, res.T)
+    assert abs(res.camera_matrix_right[0, 0] - KR[0, 0]) < 5 * res.std_intrinsics_right[0]
