@@ -668,9 +668,11 @@ def test_fisheye_matches_opencv_fisheye_calibrate(f, depth, seed):
     assert res.converged, res.reason
     assert (res.init_method == PINHOLE_START) == (f == 800.0), res.init_method
     flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
+    # (100 iterations, not TIGHT's 1000: OpenCV's rms is the same to 1e-15 after 30 as after 1000,
+    # which took 14 s with f = 800.)
     rms, K2, D2, _, _ = cv2.fisheye.calibrate([x[None].astype(np.float32) for x in obj],
                                               [x[None].astype(np.float32) for x in img], SIZE, None,
-                                              None, flags=flags, criteria=TIGHT)
+                                              None, flags=flags, criteria=(TIGHT[0], 100, TIGHT[2]))
     assert abs(res.rms - rms) <= 1e-6
     np.testing.assert_allclose(res.camera_matrix, K2, atol=1e-4)
     np.testing.assert_allclose(res.dist_coeffs, D2.ravel(), atol=1e-5)
