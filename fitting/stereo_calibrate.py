@@ -234,8 +234,9 @@ def stereo_calibrate(
         mask_cam = mask
     # Rig from the per-view relative poses: the median is robust to a view with a poor pose. That of
     # the rotation matrices' entries, projected onto SO(3): near a half turn (a camera mounted
-    # upside down), rotation vectors of the same rotation point both ways, and their median was a
-    # start 180 degrees off, which the refinement absorbed into negative focal lengths.
+    # upside down), rotation vectors of the same rotation point both ways, and their median (over
+    # an even number of views, the mean of the middle two) was a start 180 degrees off, which the
+    # refinement absorbed into negative focal lengths.
     Rl = zhang.rotation_np(mono_l.rvecs)
     Rr = zhang.rotation_np(mono_r.rvecs)
     Rrel = Rr @ np.swapaxes(Rl, -1, -2)

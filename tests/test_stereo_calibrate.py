@@ -172,9 +172,10 @@ def test_monte_carlo_sigma_is_honest():
 
 def test_camera_upside_down():
     # The right camera turned half a turn about its axis: the per-view rotation vectors of the rig
-    # point both ways (+-pi), and the median of their components was a start 180 degrees off, which
-    # the refinement absorbed into negative focal lengths (fx = -791, "converged"; OpenCV gives the
-    # same). The median of the rotation matrices is not fooled.
+    # point both ways (+-pi), and with an even number of views the median of their components
+    # averaged the two, a start 180 degrees off, which the refinement absorbed into negative focal
+    # lengths (fx = -791, "converged"; OpenCV gives the same). The median of the rotation matrices
+    # is not fooled. (12 views: with 13 the median is one of the views' and this does not occur.)
     om, T = np.array([0.0, 0.0, np.pi]), np.array([-100.0, 0.0, 0.0])
     obj, views = _rig(om, T, seed=8, n=12, noise=0.2)  # (a rig where the components' signs split)
     f32 = lambda p: p.astype(np.float32).astype(float)
