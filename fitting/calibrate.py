@@ -441,6 +441,13 @@ def check_in_image(img, size, name="image_points"):
 
 
 SWAP_MARGIN = 0.05  # image points this fraction of the size beyond an edge are outside the image
+SWAP_FRACTION = 0.05  # ... and this fraction of them outside, but inside it turned, a swapped size
+
+
+def _outside(views, size, m):
+    """The fraction of the image points more than `m` px beyond the image's right or bottom edge."""
+    pts = np.concatenate([np.reshape(v, (-1, 2)) for v in views])
+    return float(np.mean((pts[:, 0] > size[0] + m) | (pts[:, 1] > size[1] + m)))
 
 
 def _check_not_swapped(views, size):
@@ -452,7 +459,8 @@ def _check_not_swapped(views, size):
     u = max(float(np.max(v[..., 0])) for v in views)
     v = max(float(np.max(v[..., 1])) for v in views)
     m = SWAP_MARGIN * max(size)
-    if (u > w + m or v > h + m) and u <= h + m and v <= w + m:
+    if (u > w + m or v > h + m) and u <= h + m and v <= w + m and _outside(views, size, m) >= (
+            SWAP_FRACTION):
         raise ValueError(
             f"image points reach ({u:.0f}, {v:.0f}), outside the {w} x {h} image but inside a {h} x "
             f"{w} one: image_size must be (width, height)")
@@ -715,7 +723,9 @@ def _initial_shared(model: CameraModel, tie, fixed, obj, img, X, uv, w, image_si
         mode = "given"
         cfg = dict(K=K0, fisheye=model.model == "fisheye", check_tilt=check_tilt)
     elif model.model == "fisheye" and start == "pinhole":
-        K0 = zhang.initial_guess("zhang", xy, uv, w, image_size, plane_T=plane_T, **closed_form).K
+        # (Zero skew in the closed form: a free one then starts at 0, as from the standard guess.)
+        K0 = zhang.initial_guess("zhang", xy, uv, w, image_size, plane_T=plane_T,
+                                 **dict(closed_form, skew=False)).K
         mode = "given"
         cfg = dict(K=K0, fisheye=True, check_tilt=check_tilt)
     elif model.model == "fisheye":
@@ -745,14 +755,16 @@ def second_start(model: CameraModel, fixed, camera_matrix, sol) -> str | None:
     """The second start `calibrate_camera` refines from after the first gave `sol` (None: none), of
     which it keeps the solution of lower cost. Only without an initial camera matrix:
 
-    - `"centre"`, for the tilted-sensor model (opencv14) with a free tilt and principal point: the
-      image centre's principal point (OpenCV's start). A sensor tilt moves the image much as a
-      principal-point shift does, so the two are nearly degenerate, and which of the near-equal
-      minima the refinement reaches depends on the start: on Bouguet's 13 left views Zhang's start
-      alone ends at rms 0.18124 px (cx 366, 709 iterations), the centre's at OpenCV's 0.17862 (cx
-      209, 112 iterations). On his right views both end "not determined" (rcond below 1e-15), the
-      centre's lower, and below OpenCV's 0.18394 px. The other models reach the same minimum from
-      either start (Bouguet's views, left and right), so they run once.
+    - `"centre"`, for the tilted-sensor model (opencv14) with a free tilt and principal point and
+      zero skew (the closed form has no fixed principal point with free skew): the image centre's
+      principal point (OpenCV's start), unless Zhang's closed form fell back to it already. A
+      sensor tilt moves the image much as a principal-point shift does, so the two are nearly
+      degenerate, and which of the near-equal minima the refinement reaches depends on the start:
+      on Bouguet's 13 left views Zhang's start alone ends at rms 0.18124 px (cx 366, 709
+      iterations), the centre's at OpenCV's 0.17862 (cx 209, 112 iterations). On his right views
+      both end "not determined" (rcond below 1e-15), the centre's lower, and below OpenCV's
+      0.18394 px. The other models reach the same minimum from either start (Bouguet's views, left
+      and right), so they run once.
     - `"pinhole"`, for the fisheye model when the standard guess (f = max(w, h) / pi) could not be
       evaluated: the camera matrix of Zhang's pinhole closed form. A lens of long focal length
       (f = 800 px on a 640 x 480 image, say) puts corners beyond 90 degrees under that guess, and
@@ -761,8 +773,6 @@ def second_start(model: CameraModel, fixed, camera_matrix, sol) -> str | None:
     (`iterations` is the kept run's.)"""
     if camera_matrix is not None:
         return None
-    # (A fixed principal point or tilt has one start; free skew has no closed form with a fixed
-    # principal point.)
     if (model.model == "opencv" and model.nd == 14 and not ({"cx", "cy", "tau_x", "tau_y"} & fixed)
             and "skew" in fixed):
         return "centre"
@@ -866,8 +876,9 @@ def calibrate_camera(
       set is stable (at most 5 rounds; each round judges every corner at the current solution, so one
       rejected earlier comes back once it fits). A view left with fewer than 4 corners is an error.
     - `camera_matrix`, `dist_coeffs`: an initial guess (OpenCV's CALIB_USE_INTRINSIC_GUESS). Without
-      one, the opencv14 model is refined from two starts (`second_start`), which doubles its time,
-      and a fisheye camera whose standard start cannot be evaluated from a second one.
+      one, the opencv14 model (with a free tilt and principal point and zero skew) is refined from
+      two starts (`second_start`), which doubles its time, and a fisheye camera whose standard start
+      cannot be evaluated from a second one.
     - `max_iter`, `xtol`, `ftol`, `gtol`, `sigma_tol`: the Levenberg-Marquardt stopping criteria
       (`fitting.lm`): at most `max_iter` iterations; stop on a relative step below `xtol`, a
       relative cost decrease below `ftol`, a scaled gradient below `gtol`, or when the next step
@@ -902,6 +913,8 @@ def calibrate_camera(
     w0 = w
     sol = solve(a0, poses0, w)
     start = second_start(model, fixed, camera_matrix, sol)
+    if start == "centre" and method == zhang.CENTRE_START:
+        start = None  # (Zhang's closed form fell back to that start already)
     if start is not None:
         try:
             a1, poses1, K1, method1 = _initial_shared(model, tie, fixed, obj, img, X, uv, w, size,
@@ -911,7 +924,7 @@ def calibrate_camera(
         sol1 = None if a1 is None else solve(a1, poses1, w)
         if sol1 is not None and (float(sol1.cost) < float(sol.cost) or not np.isfinite(sol.cost)):
             sol, K0, method = sol1, K1, method1
-        if start == "centre":
+        if start == "centre" and sol1 is not None:
             method += f" (the lower cost of two starts: {TWO_STARTS_NOTE})"
     rejected: list = []
     if reject_outliers is not None:

@@ -15,7 +15,7 @@ the file's extension). Reading also accepts:
 - OpenCV's fisheye sample files, marked by `fisheye_model: 1` instead of `distortion_model`;
 - ROS `camera_info` YAML (`camera_matrix: {rows, cols, data}`, `distortion_model: plumb_bob`,
   `rational_polynomial` or `equidistant`);
-- plain lists of numbers for the matrices.
+- plain lists of numbers for the matrices (9 numbers row by row, or a list of rows).
 
 Without `distortion_model` or `fisheye_model`, the coefficients are OpenCV's pinhole model, whatever
 their count (a 4-coefficient file is opencv4, not fisheye). The cameras read back are in JAX's default
@@ -132,11 +132,15 @@ def write_stereo_yaml(path, result) -> None:
         fs.release()
 
 
+ROTATION_TOL = 1e-3  # |R R^T - I| up to this is a rotation (a file may round R to 4 decimals)
+
+
 def _checked_rig(R, T, where=""):
     R, T = np.asarray(R, float), np.asarray(T, float)
-    if R.shape != (3, 3) or not np.all(np.isfinite(R)) or not np.allclose(R @ R.T, np.eye(3),
-                                                                          atol=1e-6) or (
-            np.linalg.det(R) <= 0):
+    if R.size == 9:
+        R = R.reshape(3, 3)  # (a plain list of 9 numbers, row by row)
+    if R.shape != (3, 3) or not np.all(np.isfinite(R)) or not np.allclose(
+            R @ R.T, np.eye(3), atol=ROTATION_TOL) or np.linalg.det(R) <= 0:
         raise ValueError(f"{where}R must be a 3 x 3 rotation matrix, got {R.tolist()}")
     if T.size != 3 or not np.all(np.isfinite(T)):
         raise ValueError(f"{where}T must be 3 finite numbers, got {T.tolist()}")
@@ -166,9 +170,15 @@ def _open_read(path):
 
 
 def _numbers(node):
-    """The numbers of a sequence node, or None where it holds something else."""
+    """The numbers of a sequence node (or the rows of a sequence of equal sequences), or None where
+    it holds something else."""
     if not node.isSeq():
         return None
+    if node.size() and node.at(0).isSeq():
+        rows = [_numbers(node.at(i)) for i in range(node.size())]
+        if any(r is None or r.ndim != 1 or r.size != rows[0].size for r in rows):
+            return None
+        return np.stack(rows)
     out = []
     for i in range(node.size()):
         item = node.at(i)
@@ -300,6 +310,7 @@ def read_stereo_yaml(path) -> dict:
     if E is None or F is None:
         E0, F0 = essential_fundamental(R, T, K_l, K_r)
         E, F = E0 if E is None else E, F0 if F is None else F
+    E, F = (m.reshape(3, 3) if m.size == 9 else m for m in (E, F))  # (plain lists)
     for name, m in (("E", E), ("F", F)):
         if m.shape != (3, 3) or not np.all(np.isfinite(m)):
             raise ValueError(f"{path}: {name} must be a finite 3 x 3 matrix, got {m.tolist()}")

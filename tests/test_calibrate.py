@@ -392,6 +392,16 @@ def test_bad_input():
         calibrate_camera(obj5[:4] + [row[0][4]], img5[:4] + [row[1][4]], SIZE)
 
 
+def test_negative_focal_lengths_are_not_converged():
+    from fitting.calibrate import focal_verdict
+
+    K = np.array([[-791.0, 0, 324], [0, -786.0, 239], [0, 0, 1]])
+    converged, reason = focal_verdict(True, "converged: ftol", K, "right camera's ")
+    assert not converged and "right camera's focal lengths came out negative" in reason
+    assert focal_verdict(True, "converged: ftol", np.abs(K)) == (True, "converged: ftol")
+    assert focal_verdict(False, "max_iter", K) == (False, "max_iter")
+
+
 def test_bad_options_and_guesses_are_named(views):
     # Each of these once gave numpy's or Python's own error (or was taken silently); each must name
     # the argument and the problem.
@@ -667,6 +677,10 @@ def test_fisheye_matches_opencv_fisheye_calibrate(f, depth, seed):
     res = calibrate_camera(obj, img, SIZE, distortion="fisheye", sigma_tol=0.0)
     assert res.converged, res.reason
     assert (res.init_method == PINHOLE_START) == (f == 800.0), res.init_method
+    if f == 800.0:  # (the pinhole closed form with free skew and a fixed principal point raised)
+        held = calibrate_camera(obj, img, SIZE, distortion="fisheye", free=("skew",),
+                                fix=("principal_point",))
+        assert held.converged and held.init_method == PINHOLE_START, held.reason
     flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
     # (100 iterations, not TIGHT's 1000: OpenCV's rms is the same to 1e-15 after 30 as after 1000,
     # which took 14 s with f = 800.)

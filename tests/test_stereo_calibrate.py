@@ -185,3 +185,25 @@ def test_camera_upside_down():
     angle = np.linalg.norm(cv2.Rodrigues(res.R @ cv2.Rodrigues(om)[0].T)[0])
     assert angle < 1e-2 and np.linalg.norm(res.T - T) < 3.0, (angle, res.T)
     assert abs(res.camera_matrix_right[0, 0] - KR[0, 0]) < 5 * res.std_intrinsics_right[0]
+
+
+def test_failed_camera_start_is_named(bouguet, monkeypatch):
+    # A camera whose own calibration (the rig's start) is not finite (a fisheye guess of f = 60 px
+    # did this): the rig is flagged with that camera's reason, not a generic one.
+    import dataclasses
+    import importlib
+
+    sc = importlib.import_module("fitting.stereo_calibrate")  # (the package exports the function)
+
+    obj, il, ir, _ = bouguet
+    real, calls = sc.calibrate_camera, []
+
+    def right_fails(*a, **kw):  # (the left camera is calibrated first, then the right)
+        calls.append(res := real(*a, **kw))
+        if len(calls) == 2:
+            res = dataclasses.replace(res, rms=float("nan"), converged=False, reason="not finite")
+        return res
+
+    monkeypatch.setattr(sc, "calibrate_camera", right_fails)
+    res = sc.stereo_calibrate(obj, il, ir, (640, 480), fix=("k3",))
+    assert not res.converged and res.reason == "the right camera's own calibration failed: not finite"
