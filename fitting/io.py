@@ -51,13 +51,9 @@ def _open_write(path):
 
 
 def _checked_size(image_size):
-    try:
-        w, h = (int(s) for s in image_size)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"image_size must be (width, height), got {image_size!r}") from e
-    if w <= 0 or h <= 0:
-        raise ValueError(f"image_size must be (width, height) with positive sizes, got {image_size!r}")
-    return w, h
+    from .calibrate import _image_size
+
+    return _image_size(image_size)
 
 
 def _checked_camera(K, D, model, what=""):

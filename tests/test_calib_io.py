@@ -174,7 +174,7 @@ def test_writer_checks_the_camera(tmp_path):
                        "dist_coeffs must be 4"),
                       (dict(camera_matrix=K0, model="plumb_bob"), "model must be"),
                       (dict(camera_matrix=K0, image_size=(640,)), "image_size must be")):
-        with pytest.raises(ValueError, match=match):
+        with pytest.raises((TypeError, ValueError), match=match):
             write_camera_yaml(path, **{"image_size": SIZE, **kw})
     import os
 
