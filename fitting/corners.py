@@ -171,7 +171,7 @@ def find_chessboard_corners(
             continue
         c = c.astype(np.float32)
         if window > 0:
-            c = cv2.cornerSubPix(img, c, (int(window), int(window)), (-1, -1), crit)
+            c = cv2.cornerSubPix(img, c, (window, window), (-1, -1), crit)
         found.append((path, hw, c.reshape(-1, 2).astype(float)))
     _progress(len(files), len(files), "done", stream)
     sizes = [hw for _, hw, _ in found]

@@ -28,10 +28,10 @@ import os
 
 import numpy as np
 
-MODELS = ("opencv", "fisheye")
+from diffcam.projection import MODELS
+
 # `distortion_model` values of other tools (ROS camera_info) and the diffcam model each means.
 MODEL_ALIASES = {"plumb_bob": "opencv", "rational_polynomial": "opencv", "equidistant": "fisheye"}
-OPENCV_COUNTS = (0, 4, 5, 8, 12, 14)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -57,19 +57,16 @@ def _checked_size(image_size):
 
 
 def _checked_camera(K, D, model, what=""):
-    """`K (3, 3)` and `D (1, k)` as float arrays, after the checks a reader would make."""
-    if model not in MODELS:
-        raise ValueError(f"model must be one of {MODELS}, got {model!r}")
+    """`K (3, 3)` and `D (1, k)` as float arrays, checked as the reader checks them
+    (`camera_from_opencv`): nothing is written that could not be read back."""
+    from diffcam.projection import camera_from_opencv
+
     K = np.asarray(K, float)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or not np.array_equal(K[2], [0, 0, 1]) or (
-            K[1, 0] or K[0, 0] <= 0 or K[1, 1] <= 0):
-        raise ValueError(f"camera_matrix{what} must be a finite [[fx, skew, cx], [0, fy, cy], "
-                         f"[0, 0, 1]] with fx, fy > 0, got {K.tolist()}")
     D = np.zeros(0) if D is None else np.asarray(D, float).reshape(-1)
-    counts = (4,) if model == "fisheye" else OPENCV_COUNTS
-    if D.size not in counts or not np.all(np.isfinite(D)):
-        raise ValueError(f"dist_coeffs{what} must be {' or '.join(map(str, counts))} finite numbers "
-                         f"for the {model} model, got {D.tolist()}")
+    try:
+        camera_from_opencv(K, D, model=model)
+    except ValueError as e:
+        raise ValueError(f"camera{what}: {e}") from None
     return K, D.reshape(1, -1)
 
 

@@ -168,10 +168,10 @@ def test_bad_files_are_named(tmp_path):
 
 def test_writer_checks_the_camera(tmp_path):
     path = str(tmp_path / "x.yaml")
-    for kw, match in ((dict(camera_matrix=np.eye(2)), "camera_matrix must be"),
-                      (dict(camera_matrix=K0, dist_coeffs=[0.1, 0.2, 0.3]), "dist_coeffs must be"),
+    for kw, match in ((dict(camera_matrix=np.eye(2)), r"camera_matrix must have shape \(3, 3\)"),
+                      (dict(camera_matrix=K0, dist_coeffs=[0.1, 0.2, 0.3]), "takes 4, 5, 8, 12 or 14"),
                       (dict(camera_matrix=K0, dist_coeffs=np.zeros(5), model="fisheye"),
-                       "dist_coeffs must be 4"),
+                       "exactly 4 coefficients"),
                       (dict(camera_matrix=K0, model="plumb_bob"), "model must be"),
                       (dict(camera_matrix=K0, image_size=(640,)), "image_size must be")):
         with pytest.raises((TypeError, ValueError), match=match):
