@@ -110,6 +110,9 @@ class CameraModel:
         X, uv, tie = data
         return self.project(a, pose, X, tie) - uv
 
+    def recentre(self, views, data):
+        return recentre_targets(views, data)
+
     def linearize_views(self, a, poses, data):
         """Residuals `(V, P, 2)` and Jacobian columns `(V, n + 6, 2 P)` of all views by the chain
         rule, and the per-view factor `blockdiag(Jl, I) (V, 6, 6)` of the pose columns (see
@@ -241,6 +244,39 @@ def rotation_and_left_jacobian(rvec: Float[Array, "*b 3"]) -> tuple[Array, Array
     R = eye + a[..., None, None] * K + b[..., None, None] * K2
     Jl = eye + b[..., None, None] * K + c[..., None, None] * K2
     return R, Jl
+
+
+def recentre_targets(views, data):
+    """The solver's poses (`fitting.lm.structured_lm`'s `recentre`): of each view's target about its
+    centroid `c` (of the padded points: any point would do, the centroid decouples best), the same
+    rotation and `t' = t + R c`, the centroid's position in the camera frame, with the target points
+    `X - c` (`data[0]`, `(V, P, 3)`). About the target's own origin, rotation and translation are
+    coupled by the lever arm `c`: a board whose coordinates start 3000 mm from the origin (a room's
+    or a robot cell's frame) took 21 iterations instead of 5 (15 synthetic views; 1000 mm: 14), and
+    5 at any offset about its centroid; the usual chessboard, with its origin at a corner, the same
+    count either way. `back` maps the solution to the target's own poses, `t = t' - R c`, with the
+    Jacobian `d(rvec, t) / d(rvec, t') = [[I, 0], [[R c]x Jl, I]]` (`R(r + dr) c = R c - [R c]x Jl dr`
+    to first order, `Jl` the left Jacobian of SO(3))."""
+    X = data[0]
+    c = jnp.mean(X, axis=1)
+    r = views[:, :3]
+    a, b, _ = _so3_coefficients(jnp.sum(r * r, -1))
+    rc = jnp.cross(r, c)
+    lever = c + a[:, None] * rc + b[:, None] * jnp.cross(r, rc)  # R c (Rodrigues, as `rotate`)
+
+    def back(b):
+        R, Jl = rotation_and_left_jacobian(b[:, :3])
+        Rc = jnp.sum(R * c[:, None, :], -1)
+        x, y, z = Rc[:, 0, None], Rc[:, 1, None], Rc[:, 2, None]
+        cross = jnp.stack([y * Jl[:, 2] - z * Jl[:, 1], z * Jl[:, 0] - x * Jl[:, 2],
+                           x * Jl[:, 1] - y * Jl[:, 0]], 1)  # [R c]x Jl
+        eye = jnp.broadcast_to(jnp.eye(3, dtype=b.dtype), Jl.shape)
+        G = jnp.concatenate([jnp.concatenate([eye, jnp.zeros_like(Jl)], 2),
+                             jnp.concatenate([cross, eye], 2)], 1)
+        return jnp.concatenate([b[:, :3], b[:, 3:] - Rc], 1), G
+
+    return (jnp.concatenate([r, views[:, 3:] + lever], 1),
+            (X - c[:, None], *data[1:]), back)
 
 
 def rotate(rvec: Float[Array, "3"], X: Float[Array, "N 3"]) -> Float[Array, "N 3"]:
@@ -565,8 +601,7 @@ class CalibrationResult:
 
     def full_covariance(self) -> np.ndarray:
         """Dense covariance of `[shared block, pose_1, ..., pose_V]` (fixed parameters: 0)."""
-        U, V, W, mask, s2 = self._normal
-        return _full_covariance(U, V, W, mask, s2)
+        return _full_covariance(*self._normal)
 
 
 def _schur_parts(U, V, W, mask):
@@ -674,7 +709,10 @@ def pose_covariance(Vinv, W, mask, cov, s2):
     return s2 * Vinv + G @ cov @ np.swapaxes(G, 1, 2)
 
 
-def _full_covariance(U, V, W, mask, s2):
+def _full_covariance(U, V, W, mask, s2, jac=None):
+    """The dense covariance from the normal equations `U, V, W` of the solver's poses; `jac`
+    `(V, p, p)`: each view's Jacobian from those to the reported poses (`LMSolution.view_jacobian`),
+    applied as `B C B^T`, `B = blockdiag(I, jac_1, ..., jac_V)`."""
     n, p, nv = U.shape[0], V.shape[-1], V.shape[0]
     cov_a, _, Vinv = _schur_cov(U, V, W, mask, s2)
     Sinv = cov_a / s2
@@ -687,6 +725,10 @@ def _full_covariance(U, V, W, mask, s2):
     out[n:, n:] = Gf @ Sinv @ Gf.T
     for i in range(nv):
         out[n + p * i:n + p * (i + 1), n + p * i:n + p * (i + 1)] += Vinv[i]
+    if jac is not None:
+        m = n + p * nv
+        out[n:] = (jac @ out[n:].reshape(nv, p, m)).reshape(p * nv, m)
+        out[:, n:] = np.einsum("rvj,vij->rvi", out[:, n:].reshape(m, nv, p), jac).reshape(m, p * nv)
     return s2 * out
 
 
@@ -1055,7 +1097,8 @@ def _mono_result(model, tie, names, mask, sol, w, counts, size, distortion, loss
     if tie:
         std_a[1] = a[1] * std_a[0]
     # Per-view pose sigmas: diag of sigma^2 (V_i^-1 + V_i^-1 W_i^T S^-1 W_i V_i^-1).
-    cov_p = pose_covariance(Vinv, W, mask, cov, s2)
+    G = np.asarray(sol.view_jacobian)  # (the blocks are of the solver's poses: `recentre_targets`)
+    cov_p = G @ pose_covariance(Vinv, W, mask, cov, s2) @ np.swapaxes(G, 1, 2)
     std_ext = np.sqrt(np.clip(np.diagonal(cov_p, axis1=1, axis2=2), 0, None))
     K = _camera_matrix_from(a, tie)
     converged, reason = focal_verdict(converged, reason, K)
@@ -1073,4 +1116,4 @@ def _mono_result(model, tie, names, mask, sol, w, counts, size, distortion, loss
         sigma=float(np.sqrt(s2)) if s2 >= 0 else float("nan"), converged=converged, reason=reason,
         iterations=int(sol.iterations), image_size=size, distortion=distortion, loss=loss,
         residuals=residuals, inliers=inliers, rejected=rejected, initial_camera_matrix=K0,
-        init_method=method, _normal=(U, V, W, mask, s2))
+        init_method=method, _normal=(U, V, W, mask, s2, G))

@@ -35,6 +35,7 @@ from .calibrate import (
     names_tuple,
     pad_views,
     pose_covariance,
+    recentre_targets,
     reject_loop,
     rotate,
     settle_sigma_tol,
@@ -62,6 +63,9 @@ class StereoModel:
         el = self.cam.camera(al, tie).project(Xl)[0] - uvl
         er = self.cam.camera(ar, tie).project(Xr)[0] - uvr
         return jnp.concatenate([el, er], axis=0)
+
+    def recentre(self, views, data):
+        return recentre_targets(views, data)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -295,7 +299,8 @@ def stereo_calibrate(
     std_l, std_r = std[:n].copy(), std[n:2 * n].copy()
     if tie:
         std_l[1], std_r[1] = a[1] * std_l[0], a[n + 1] * std_r[0]
-    cov_p = pose_covariance(Vinv, sol.W, full_mask, cov, s2)
+    G = sol.view_jacobian  # (the blocks are of the solver's poses: `recentre_targets`)
+    cov_p = G @ pose_covariance(Vinv, sol.W, full_mask, cov, s2) @ np.swapaxes(G, 1, 2)
     K_l = _camera_matrix_from(a[:n], tie)
     K_r = _camera_matrix_from(a[n:2 * n], tie)
     converged, reason = focal_verdict(converged, reason, K_l, "left camera's ")

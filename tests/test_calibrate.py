@@ -41,7 +41,7 @@ def views():
 def test_matches_opencv_rms_and_parameters(views):
     obj, img = views
     res = calibrate_camera(obj, img, SIZE)
-    rms, K, D, _, _, std, _, pve = cv2.calibrateCameraExtended(
+    rms, K, D, _, _, std, std_ext, pve = cv2.calibrateCameraExtended(
         f32(obj), f32(img), SIZE, None, None, criteria=TIGHT)
     assert res.converged, res.reason
     assert abs(res.rms - rms) <= 1e-6
@@ -49,6 +49,7 @@ def test_matches_opencv_rms_and_parameters(views):
     np.testing.assert_allclose(res.dist_coeffs, D.ravel(), atol=1e-4)
     np.testing.assert_allclose(res.per_view_errors, pve.ravel(), atol=1e-5)
     np.testing.assert_allclose(res.std_intrinsics, std.ravel(), rtol=1e-3, atol=1e-9)
+    np.testing.assert_allclose(res.std_extrinsics, std_ext.reshape(-1, 6), rtol=1e-3)
     # The truth is within a few sigma.
     assert abs(res.camera_matrix[0, 0] - K_TRUE[0, 0]) < 4 * res.std_intrinsics[0]
     # The dense covariance agrees with the reported blocks: shared, and each view's pose sigmas.
@@ -222,15 +223,26 @@ def test_board_far_from_its_origin_and_a_view_out_of_order(views):
     # A board whose coordinates start far from the origin (a room's or a robot cell's frame): the
     # same calibration as OpenCV's (and as without the offset). The start's poses were found about
     # the plane's origin, and the rotation's projection onto SO(3) then moved the board's image by
-    # that change times 3000 mm: points behind the camera, rms NaN "check image_size".
+    # that change times 3000 mm: points behind the camera, rms NaN "check image_size". Then the
+    # solver took 21 iterations instead of 5 (15 views), with the poses about the target's origin:
+    # rotation and translation coupled by the 3000 mm lever arm. It now works about each board's
+    # centroid, and the poses and their sigmas are mapped back (OpenCV's are the oracle).
     obj, img = views
     ref = calibrate_camera(obj, img, SIZE)
     far = [o + [3000.0, -1500.0, 0.0] for o in obj]
     res = calibrate_camera(far, img, SIZE)
-    rms = cv2.calibrateCamera(f32(far), f32(img), SIZE, None, None, criteria=TIGHT)[0]
+    rms, _, _, rvecs, tvecs, _, std_ext, _ = cv2.calibrateCameraExtended(
+        f32(far), f32(img), SIZE, None, None, criteria=TIGHT)
     assert res.converged, res.reason
     assert abs(res.rms - rms) <= 1e-6 and abs(res.rms - ref.rms) <= 1e-9
+    assert res.iterations <= ref.iterations + 1, (res.iterations, ref.iterations)
     np.testing.assert_allclose(res.camera_matrix, ref.camera_matrix, atol=1e-3)
+    poses = np.c_[np.reshape(rvecs, (-1, 3)), np.reshape(tvecs, (-1, 3))]
+    assert np.max(np.abs(np.c_[res.rvecs, res.tvecs] - poses) / res.std_extrinsics) < 1e-3
+    np.testing.assert_allclose(res.std_extrinsics, std_ext.reshape(-1, 6), rtol=1e-3)
+    C = res.full_covariance()
+    n = len(res.param_names)
+    np.testing.assert_allclose(np.sqrt(np.diag(C)[n:]).reshape(-1, 6), res.std_extrinsics, rtol=1e-9)
     # A view whose corners are off by one in their order: the start cannot be evaluated there, and
     # the reason names that view (it blamed image_size and the camera matrix, before).
     bad = [p.copy() for p in img]

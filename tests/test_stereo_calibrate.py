@@ -6,6 +6,7 @@ import pytest
 from calib_helpers import D_TRUE, K_TRUE, SIZE, TIGHT, board, bouguet_corners, bouguet_reference, f32
 
 from fitting.stereo_calibrate import stereo_calibrate
+from fitting.zhang import rotation_np
 
 
 @pytest.fixture(scope="module")
@@ -78,6 +79,24 @@ def test_fix_intrinsic_keeps_cameras(bouguet):
         stereo_calibrate(obj, il, ir, (640, 480), fix_intrinsic=True)
     with pytest.raises(ValueError, match="views"):
         stereo_calibrate(obj, il, ir[:-1], (640, 480))
+
+
+def test_board_far_from_its_origin(bouguet):
+    # The board's coordinates 3000 mm from their origin (a robot cell's frame): the same rig, the
+    # same sigmas, and each pose moved by the lever arm, t' = t - R offset. (The solver works about
+    # each board's centroid, `calibrate.recentre_targets`: this checks the poses and their sigmas
+    # mapped back to the board's own origin.)
+    obj, il, ir, ref = bouguet
+    offset = np.array([3000.0, -1500.0, 0.0])
+    res = stereo_calibrate([o + offset for o in obj], il, ir, (640, 480), fix=("k3",))
+    assert res.converged, res.reason
+    assert abs(res.rms - ref.rms) <= 1e-9 and res.iterations <= ref.iterations + 1
+    # (Both stop within 1e-3 sigma of the minimum.)
+    assert np.max(np.abs(np.r_[res.om - ref.om, res.T - ref.T]) / np.r_[ref.std_om, ref.std_T]) < 1e-3
+    np.testing.assert_allclose(np.r_[res.std_om, res.std_T], np.r_[ref.std_om, ref.std_T], rtol=1e-4)
+    moved = np.c_[ref.rvecs, ref.tvecs - (rotation_np(ref.rvecs) @ offset)]
+    assert np.max(np.abs(np.c_[res.rvecs, res.tvecs] - moved) / ref.std_extrinsics) < 1e-3
+    np.testing.assert_allclose(res.std_extrinsics[:, :3], ref.std_extrinsics[:, :3], rtol=1e-4)
 
 
 def test_zero_baseline_is_not_a_rig(bouguet):
