@@ -110,9 +110,6 @@ class CameraModel:
         X, uv, tie = data
         return self.project(a, pose, X, tie) - uv
 
-    def recentre(self, views, data):
-        return recentre_targets(views, data)
-
     def linearize_views(self, a, poses, data):
         """Residuals `(V, P, 2)` and Jacobian columns `(V, n + 6, 2 P)` of all views by the chain
         rule, and the per-view factor `blockdiag(Jl, I) (V, 6, 6)` of the pose columns (see
@@ -246,37 +243,62 @@ def rotation_and_left_jacobian(rvec: Float[Array, "*b 3"]) -> tuple[Array, Array
     return R, Jl
 
 
-def recentre_targets(views, data):
-    """The solver's poses (`fitting.lm.structured_lm`'s `recentre`): of each view's target about its
-    centroid `c` (of the padded points: any point would do, the centroid decouples best), the same
-    rotation and `t' = t + R c`, the centroid's position in the camera frame, with the target points
-    `X - c` (`data[0]`, `(V, P, 3)`). About the target's own origin, rotation and translation are
-    coupled by the lever arm `c`: a board whose coordinates start 3000 mm from the origin (a room's
-    or a robot cell's frame) took 21 iterations instead of 5 (15 synthetic views; 1000 mm: 14), and
-    5 at any offset about its centroid; the usual chessboard, with its origin at a corner, the same
-    count either way. `back` maps the solution to the target's own poses, `t = t' - R c`, with the
-    Jacobian `d(rvec, t) / d(rvec, t') = [[I, 0], [[R c]x Jl, I]]` (`R(r + dr) c = R c - [R c]x Jl dr`
-    to first order, `Jl` the left Jacobian of SO(3))."""
-    X = data[0]
-    c = jnp.mean(X, axis=1)
-    r = views[:, :3]
-    a, b, _ = _so3_coefficients(jnp.sum(r * r, -1))
-    rc = jnp.cross(r, c)
-    lever = c + a[:, None] * rc + b[:, None] * jnp.cross(r, rc)  # R c (Rodrigues, as `rotate`)
+LEVER_MAX = 3.0  # targets further than this many times their extent from their origin: centred
 
-    def back(b):
-        R, Jl = rotation_and_left_jacobian(b[:, :3])
-        Rc = jnp.sum(R * c[:, None, :], -1)
-        x, y, z = Rc[:, 0, None], Rc[:, 1, None], Rc[:, 2, None]
-        cross = jnp.stack([y * Jl[:, 2] - z * Jl[:, 1], z * Jl[:, 0] - x * Jl[:, 2],
-                           x * Jl[:, 1] - y * Jl[:, 0]], 1)  # [R c]x Jl
-        eye = jnp.broadcast_to(jnp.eye(3, dtype=b.dtype), Jl.shape)
-        G = jnp.concatenate([jnp.concatenate([eye, jnp.zeros_like(Jl)], 2),
-                             jnp.concatenate([cross, eye], 2)], 1)
-        return jnp.concatenate([b[:, :3], b[:, 3:] - Rc], 1), G
 
-    return (jnp.concatenate([r, views[:, 3:] + lever], 1),
-            (X - c[:, None], *data[1:]), back)
+def target_centres(X):
+    """The points `(V, 3)` about which the solver takes each view's pose, or None (the target's own
+    origin): each view's centroid when the targets' coordinates lie further than `LEVER_MAX` times
+    their extent from their origin (padding repeats a point: any point would do).
+
+    About the target's own origin, rotation and translation are coupled by the lever arm: a board
+    whose coordinates start 3000 mm from the origin (a room's or a robot cell's frame) took 21
+    iterations instead of 5 (15 synthetic views; 1000 mm: 14, 500 mm: 5), and 5 at any offset about
+    its centroid. The usual chessboard, with its origin at a corner, takes the same count either way,
+    and is not centred (two reductions decide it: the centring costs about 0.3 ms of numpy, 5 % of
+    a 15-view calibration; in the compiled solver it cost 0.3 s more compilation of the first)."""
+    lo, hi = X.min((0, 1)), X.max((0, 1))
+    if max(float(np.abs(lo).max()), float(np.abs(hi).max())) <= LEVER_MAX * float((hi - lo).max()):
+        return None
+    return X.mean(1)
+
+
+def centre_poses(poses, c):
+    """`(V, 6)` poses `[rvec, t]` of the targets -> those of the targets centred on `c` (None: as they
+    are): `[rvec, t + R c]`, `t'` the centroid's position in the camera frame."""
+    if c is None:
+        return poses
+    R = zhang.rotation_np(poses[:, :3])
+    return np.concatenate([poses[:, :3], poses[:, 3:] + np.sum(R * c[:, None, :], -1)], axis=1)
+
+
+def uncentre_poses(poses, c):
+    """`centre_poses`' inverse: `t = t' - R c`."""
+    if c is None:
+        return poses
+    R = zhang.rotation_np(poses[:, :3])
+    return np.concatenate([poses[:, :3], poses[:, 3:] - np.sum(R * c[:, None, :], -1)], axis=1)
+
+
+def pose_jacobians(rvecs, c):
+    """`d(rvec, t) / d(rvec, t')` `(V, 6, 6)` of `uncentre_poses`, `t = t' - R c` (None: c is None):
+    `[[I, 0], [[R c]x Jl, I]]` (`R(r + dr) c = R c - [R c]x Jl dr` to first order, `Jl` the left
+    Jacobian of SO(3)). The solver's normal equations are of its own poses: a view's covariance `C`
+    from them is `G C G^T` for the reported poses."""
+    if c is None:
+        return None
+    R, Jl = zhang.rotation_and_left_jacobian_np(rvecs)
+    Rc = np.sum(R * c[:, None, :], -1)
+    x, y, z = Rc[:, 0, None], Rc[:, 1, None], Rc[:, 2, None]
+    G = np.zeros((len(c), 6, 6))
+    G[:, _DIAG6, _DIAG6] = 1.0
+    G[:, 3, :3] = y * Jl[:, 2] - z * Jl[:, 1]  # [R c]x Jl, row by row
+    G[:, 4, :3] = z * Jl[:, 0] - x * Jl[:, 2]
+    G[:, 5, :3] = x * Jl[:, 1] - y * Jl[:, 0]
+    return G
+
+
+_DIAG6 = np.arange(6)
 
 
 def rotate(rvec: Float[Array, "3"], X: Float[Array, "N 3"]) -> Float[Array, "N 3"]:
@@ -553,7 +575,7 @@ class CalibrationResult:
     - `per_view_errors` (V,): per-view RMS (px).
     - `std_intrinsics`: 1-sigma in OpenCV's calibrateCameraExtended order (18 values; fisheye: 8,
       `fx, fy, cx, cy, k1..k4`); fixed parameters have 0. `std_skew`: the skew's (0 if fixed).
-    - `std_extrinsics` (V x 6): 1-sigma of `[rvec, tvec]` per view.
+    - `std_extrinsics` (V x 6): 1-sigma of `[rvec, tvec]` per view (computed on first use).
     - `covariance`: covariance of the shared block (`param_names` order, fixed rows/columns 0);
       `full_covariance()` gives the covariance of every parameter (shared block, then the poses).
     - `sigma`: the estimated per-coordinate noise (px).
@@ -571,7 +593,6 @@ class CalibrationResult:
     per_view_errors: np.ndarray
     std_intrinsics: np.ndarray
     std_skew: float
-    std_extrinsics: np.ndarray
     covariance: np.ndarray
     param_names: tuple
     sigma: float
@@ -586,6 +607,7 @@ class CalibrationResult:
     rejected: list
     initial_camera_matrix: np.ndarray
     init_method: str
+    # U, V, W, mask, s2, cov, the targets' centres, V^-1
     _normal: tuple = dataclasses.field(repr=False, default=())
 
     @property
@@ -599,9 +621,16 @@ class CalibrationResult:
 
         return camera_from_opencv(self.camera_matrix, self.dist_coeffs, model=self.model)
 
+    @functools.cached_property
+    def std_extrinsics(self) -> np.ndarray:
+        """(V x 6): 1-sigma of `[rvec, tvec]` per view (computed on first use)."""
+        _, _, W, mask, s2, cov, c, Vinv = self._normal
+        return pose_sigmas(Vinv, W, mask, cov, s2, self.rvecs, c)
+
     def full_covariance(self) -> np.ndarray:
         """Dense covariance of `[shared block, pose_1, ..., pose_V]` (fixed parameters: 0)."""
-        return _full_covariance(*self._normal)
+        U, V, W, mask, s2, _, c, _ = self._normal
+        return _full_covariance(U, V, W, mask, s2, pose_jacobians(self.rvecs, c))
 
 
 def _schur_parts(U, V, W, mask):
@@ -702,16 +731,22 @@ def _vinv_wt(Vinv, W, mask):
     return Vinv @ np.swapaxes(W * mask[None, :, None], 1, 2)
 
 
-def pose_covariance(Vinv, W, mask, cov, s2):
-    """Per-view pose covariances `sigma^2 V_i^-1 + V_i^-1 W_i^T cov W_i V_i^-1`, `cov` that of the
-    shared block (fixed parameters masked out)."""
-    G = _vinv_wt(Vinv, W, mask)
-    return s2 * Vinv + G @ cov @ np.swapaxes(G, 1, 2)
+def pose_sigmas(Vinv, W, mask, cov, s2, rvecs, c):
+    """Per-view pose sigmas `(V, 6)`: the square roots of the diagonal of `G C G^T`, with
+    `C = sigma^2 V_i^-1 + V_i^-1 W_i^T cov W_i V_i^-1` the covariance of the solver's pose (`cov`
+    that of the shared block, fixed parameters masked out) and `G` the Jacobian to the reported
+    one (`pose_jacobians`; `rvecs`, the centroids `c`)."""
+    H = _vinv_wt(Vinv, W, mask)
+    C = s2 * Vinv + H @ cov @ np.swapaxes(H, 1, 2)
+    G = pose_jacobians(rvecs, c)
+    if G is not None:
+        C = G @ C @ np.swapaxes(G, 1, 2)
+    return np.sqrt(np.clip(np.diagonal(C, axis1=1, axis2=2), 0, None))
 
 
 def _full_covariance(U, V, W, mask, s2, jac=None):
     """The dense covariance from the normal equations `U, V, W` of the solver's poses; `jac`
-    `(V, p, p)`: each view's Jacobian from those to the reported poses (`LMSolution.view_jacobian`),
+    `(V, p, p)`: each view's Jacobian from those to the reported poses (`pose_jacobians`),
     applied as `B C B^T`, `B = blockdiag(I, jac_1, ..., jac_V)`."""
     n, p, nv = U.shape[0], V.shape[-1], V.shape[0]
     cov_a, _, Vinv = _schur_cov(U, V, W, mask, s2)
@@ -965,13 +1000,14 @@ def calibrate_camera(
     X, uv, w = pad_views(obj, img)
     a0, poses0, K0, method = _initial_shared(model, tie, fixed, obj, img, X, uv, w, size,
                                              camera_matrix, dist_coeffs)
+    c = target_centres(X)  # (the solver's poses are about these: see there)
     # numpy in, numpy out: structured_lm runs in float64 whatever the caller's setting.
-    data = (X, uv, np.full(len(X), float(tie)))
+    data = (X if c is None else X - c[:, None], uv, np.full(len(X), float(tie)))
     solve = lambda a, p, w, sigma_tol=sigma_tol, max_iter=max_iter: lm.structured_lm(
         model, a, p, data, w, mask=mask, loss=loss, loss_scale=loss_scale, max_iter=max_iter,
         xtol=xtol, ftol=ftol, gtol=gtol, sigma_tol=sigma_tol)
     w0 = w
-    sol = solve(a0, poses0, w)
+    sol = solve(a0, centre_poses(poses0, c), w)
     start = second_start(model, fixed, camera_matrix, sol)
     if start == "centre" and method == zhang.CENTRE_START:
         start = None  # (Zhang's closed form fell back to that start already)
@@ -981,7 +1017,7 @@ def calibrate_camera(
                                                       None, dist_coeffs, start)
         except zhang.DegenerateViewsError:  # (the pinhole closed form on a wide fisheye lens)
             a1 = None
-        sol1 = None if a1 is None else solve(a1, poses1, w)
+        sol1 = None if a1 is None else solve(a1, centre_poses(poses1, c), w)
         if sol1 is not None and (float(sol1.cost) < float(sol.cost) or not np.isfinite(sol.cost)):
             sol, K0, method = sol1, K1, method1
         if start == "centre" and sol1 is not None:
@@ -992,7 +1028,7 @@ def calibrate_camera(
         rejected = [(int(i), int(j)) for i, j in zip(*np.nonzero(out))]
     sol, parts = settle_sigma_tol(lambda a, p, s, m: solve(a, p, w, s, m), sol, mask, max_iter)
     return _mono_result(model, tie, names, mask, sol, w, counts, size, distortion,
-                        loss, loss_scale, rejected, K0, method, parts,
+                        loss, loss_scale, rejected, K0, method, parts, c,
                         all_residuals(solve, sol, w, w0))
 
 
@@ -1075,9 +1111,9 @@ def settle_sigma_tol(solve, sol, mask, max_iter):
 
 
 def _mono_result(model, tie, names, mask, sol, w, counts, size, distortion, loss, loss_scale,
-                 rejected, K0, method, parts, e_all=None):
+                 rejected, K0, method, parts, c, e_all=None):
     a = np.asarray(sol.shared)
-    poses = np.asarray(sol.views)
+    poses = uncentre_poses(np.asarray(sol.views), c)
     e = np.asarray(sol.residuals)
     used = w > 0
     sq = np.sum(e * e, -1)  # (the solver's residuals are 0 where the weight is)
@@ -1096,10 +1132,6 @@ def _mono_result(model, tie, names, mask, sol, w, counts, size, distortion, loss
     std_a = np.sqrt(np.clip(np.diag(cov), 0, None))
     if tie:
         std_a[1] = a[1] * std_a[0]
-    # Per-view pose sigmas: diag of sigma^2 (V_i^-1 + V_i^-1 W_i^T S^-1 W_i V_i^-1).
-    G = np.asarray(sol.view_jacobian)  # (the blocks are of the solver's poses: `recentre_targets`)
-    cov_p = G @ pose_covariance(Vinv, W, mask, cov, s2) @ np.swapaxes(G, 1, 2)
-    std_ext = np.sqrt(np.clip(np.diagonal(cov_p, axis1=1, axis2=2), 0, None))
     K = _camera_matrix_from(a, tie)
     converged, reason = focal_verdict(converged, reason, K)
     e = e if e_all is None else e_all  # (rejected corners' too)
@@ -1112,8 +1144,8 @@ def _mono_result(model, tie, names, mask, sol, w, counts, size, distortion, loss
         rms=rms, camera_matrix=K, dist_coeffs=a[5:].copy(), rvecs=poses[:, :3].copy(),
         tvecs=poses[:, 3:].copy(), per_view_errors=per_view,
         std_intrinsics=std_opencv_order(names, std_a, tie, model.model),
-        std_skew=float(std_a[4]), std_extrinsics=std_ext, covariance=cov, param_names=names,
+        std_skew=float(std_a[4]), covariance=cov, param_names=names,
         sigma=float(np.sqrt(s2)) if s2 >= 0 else float("nan"), converged=converged, reason=reason,
         iterations=int(sol.iterations), image_size=size, distortion=distortion, loss=loss,
         residuals=residuals, inliers=inliers, rejected=rejected, initial_camera_matrix=K0,
-        init_method=method, _normal=(U, V, W, mask, s2, G))
+        init_method=method, _normal=(U, V, W, mask, s2, cov, c, Vinv))

@@ -162,12 +162,6 @@ class LMSolution(eqx.Module):
     solution, with the fixed shared parameters' rows and columns left as they are: they are what the
     covariance needs. `residuals` are the per-view residuals `fn(...)` at the solution (0 where the
     weight is 0).
-
-    `views` are in the caller's parametrisation. Where `fn` has a `recentre` method (see
-    `structured_lm`), the solver works in its own: `V`, `W` and `g_views` are with respect to those
-    view parameters, and `view_jacobian` `(V, p, p)` is `d views / d (the solver's)` at the solution,
-    so that a view's covariance is `G C G^T` with `C` the one the blocks give (the identity
-    otherwise).
     """
 
     shared: Float[Array, " n"]
@@ -182,7 +176,6 @@ class LMSolution(eqx.Module):
     W: Float[Array, "V n p"]
     g_shared: Float[Array, " n"]
     g_views: Float[Array, "V p"]
-    view_jacobian: Float[Array, "V p p"]
     residuals: Float[Array, "V P k"]
 
 
@@ -421,9 +414,6 @@ def _lm_impl(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xt
     """
     n, (nv, p) = shared0.shape[0], views0.shape
     f = shared0.dtype
-    recentre = getattr(fn, "recentre", None)
-    if recentre is not None:  # the solver's own view parameters, and the map back
-        views0, data, back = recentre(views0, data)
     zeros = lambda *s: jnp.zeros(s, f)
     # The residuals' shape from one view's residual function: far cheaper to trace than the blocks.
     P, k = jax.eval_shape(fn, shared0, views0[0], jax.tree.map(lambda x: x[0], data)).shape
@@ -489,10 +479,8 @@ def _lm_impl(fn, loss, shared0, views0, data, weights, mask, scale, max_iter, xt
     a, b, cost, N, E, lam, _, it, stop, cost0, _, _, _ = lax.while_loop(
         lambda st: st[8] == RUNNING, body, st)
     U, V, W, ga, gb = _split(N, n)
-    b, G = back(b) if recentre is not None else (b, jnp.broadcast_to(jnp.eye(p, dtype=f), (nv, p, p)))
     return LMSolution(shared=a, views=b, cost=cost, initial_cost=cost0, iterations=it, stop=stop,
-                      lam=lam, U=U, V=V, W=W, g_shared=ga, g_views=gb, view_jacobian=G,
-                      residuals=E)
+                      lam=lam, U=U, V=V, W=W, g_shared=ga, g_views=gb, residuals=E)
 
 
 def _unpack(shapes, flat):
@@ -532,7 +520,7 @@ def _lm_packed(fn, loss, layout, flat):
 
 
 _SOLUTION_FIELDS = ("shared", "views", "cost", "initial_cost", "iterations", "stop", "lam", "U", "V",
-                    "W", "g_shared", "g_views", "view_jacobian")
+                    "W", "g_shared", "g_views")
 # `_solution` rebuilds an LMSolution from leaves in this order, then the residuals.
 assert _SOLUTION_FIELDS + ("residuals",) == tuple(f.name for f in dataclasses.fields(LMSolution))
 
@@ -544,8 +532,7 @@ _SOLUTION_DEF = jax.tree.structure(LMSolution(*range(len(_SOLUTION_FIELDS) + 1))
 
 def _solution(flat, residuals, n, nv, p) -> LMSolution:
     """`_lm_packed`'s outputs as an `LMSolution` of numpy arrays."""
-    shapes = ((n,), (nv, p), (), (), (), (), (), (n, n), (nv, p, p), (nv, n, p), (n,), (nv, p),
-              (nv, p, p))
+    shapes = ((n,), (nv, p), (), (), (), (), (), (n, n), (nv, p, p), (nv, n, p), (n,), (nv, p))
     leaves = _unpack(shapes, np.asarray(flat))
     leaves[4], leaves[5] = np.asarray(int(leaves[4])), np.asarray(int(leaves[5]))  # iterations, stop
     return jax.tree.unflatten(_SOLUTION_DEF, [*leaves, np.asarray(residuals)])
@@ -602,10 +589,7 @@ def structured_lm(
 
     - `fn`: per-view residual `fn(shared, view_params, view_data) -> (P, k)` (P points, k-vector
       residual each). It must be hashable and stable across calls (a module-level function or a frozen
-      dataclass) since it is a static argument of the compiled solver. Optionally, a method
-      `fn.recentre(views, data) -> (views', data', back)` gives the solver view parameters of its
-      own (traced, in the compiled program): `fn` is then evaluated on `(views', data')`, and
-      `back(views') -> (views, d views / d views')` maps the solution back (see `LMSolution`).
+      dataclass) since it is a static argument of the compiled solver.
     - `shared0`, `views0`: the initial shared `(n,)` and per-view `(V, p)` parameters.
     - `data`: a pytree whose leaves have a leading axis of size V (the per-view data).
     - `weights`: `(V, P)` per-point weights; 0 marks padding or rejected points.

@@ -15,6 +15,7 @@ rig as the per-view median of `R_r R_l^T`, `t_r - R t_l` (as OpenCV does).
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax.numpy as jnp
 import numpy as np
@@ -28,18 +29,20 @@ from .calibrate import (
     _schur_cov,
     all_residuals,
     calibrate_camera,
+    centre_poses,
     check_in_image,
     check_reject,
     check_views,
     focal_verdict,
     names_tuple,
     pad_views,
-    pose_covariance,
-    recentre_targets,
+    pose_sigmas,
     reject_loop,
     rotate,
     settle_sigma_tol,
     std_opencv_order,
+    target_centres,
+    uncentre_poses,
     verdict,
     view_counts,
 )
@@ -63,9 +66,6 @@ class StereoModel:
         el = self.cam.camera(al, tie).project(Xl)[0] - uvl
         er = self.cam.camera(ar, tie).project(Xr)[0] - uvr
         return jnp.concatenate([el, er], axis=0)
-
-    def recentre(self, views, data):
-        return recentre_targets(views, data)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -100,7 +100,6 @@ class StereoCalibrationResult:
     std_intrinsics_right: np.ndarray
     std_om: np.ndarray
     std_T: np.ndarray
-    std_extrinsics: np.ndarray
     covariance: np.ndarray
     param_names: tuple
     sigma: float
@@ -116,6 +115,13 @@ class StereoCalibrationResult:
     rejected: list = dataclasses.field(default_factory=list)
     inliers_left: list = dataclasses.field(default_factory=list)
     inliers_right: list = dataclasses.field(default_factory=list)
+    _poses: tuple = dataclasses.field(repr=False, default=())  # V^-1, W, mask, s2, cov, centres
+
+    @functools.cached_property
+    def std_extrinsics(self) -> np.ndarray:
+        """(V x 6): 1-sigma of `[rvec, tvec]` per view (computed on first use)."""
+        Vinv, W, mask, s2, cov, c = self._poses
+        return pose_sigmas(Vinv, W, mask, cov, s2, self.rvecs, c)
 
     @property
     def model(self) -> str:
@@ -257,13 +263,14 @@ def stereo_calibrate(
     _, uvr, _ = pad_views(obj, imgr)
     w = np.concatenate([wl, wl], axis=1)
     smodel = StereoModel(model)
+    c = target_centres(X)  # (the solver's poses are about these: see there)
     # numpy in, numpy out: structured_lm runs in float64 whatever the caller's setting.
-    data = (X, uvl, uvr, np.full(len(X), float(tie)))
+    data = (X if c is None else X - c[:, None], uvl, uvr, np.full(len(X), float(tie)))
     solve = lambda a, p, w, sigma_tol=sigma_tol, max_iter=max_iter: lm.structured_lm(
         smodel, a, p, data, w, mask=full_mask, loss=loss, loss_scale=loss_scale, max_iter=max_iter,
         xtol=xtol, ftol=ftol, gtol=gtol, sigma_tol=sigma_tol)
     w0 = w
-    sol = solve(a0, poses0, w)
+    sol = solve(a0, centre_poses(poses0, c), w)
     P = X.shape[1]
     rejected: list = []
     if reject_outliers is not None:
@@ -289,8 +296,9 @@ def stereo_calibrate(
     cov, rcond, Vinv = _schur_cov(sol.U, sol.V, sol.W, full_mask, s2, parts)
     std = np.sqrt(np.clip(np.diag(cov), 0, None))
     converged, reason = verdict(sol, rcond, dof)
+    poses = uncentre_poses(np.asarray(sol.views), c)
     baseline, distance = float(np.linalg.norm(a[2 * n + 3:])), float(
-        np.median(np.linalg.norm(sol.views[:, 3:], axis=1)))
+        np.median(np.linalg.norm(poses[:, 3:], axis=1)))
     if converged and not baseline > BASELINE_MIN * distance:
         converged = False
         reason = (f"not determined: the rig's baseline is zero (|T| = {baseline:.3g} against a "
@@ -299,8 +307,6 @@ def stereo_calibrate(
     std_l, std_r = std[:n].copy(), std[n:2 * n].copy()
     if tie:
         std_l[1], std_r[1] = a[1] * std_l[0], a[n + 1] * std_r[0]
-    G = sol.view_jacobian  # (the blocks are of the solver's poses: `recentre_targets`)
-    cov_p = G @ pose_covariance(Vinv, sol.W, full_mask, cov, s2) @ np.swapaxes(G, 1, 2)
     K_l = _camera_matrix_from(a[:n], tie)
     K_r = _camera_matrix_from(a[n:2 * n], tie)
     converged, reason = focal_verdict(converged, reason, K_l, "left camera's ")
@@ -320,15 +326,15 @@ def stereo_calibrate(
     return StereoCalibrationResult(
         rms=rms, camera_matrix_left=K_l, dist_coeffs_left=a[5:n].copy(), camera_matrix_right=K_r,
         dist_coeffs_right=a[n + 5:2 * n].copy(), R=R, T=T.copy(), om=om.copy(), E=E, F=F,
-        rvecs=sol.views[:, :3].copy(), tvecs=sol.views[:, 3:].copy(), per_view_errors=per_view,
+        rvecs=poses[:, :3].copy(), tvecs=poses[:, 3:].copy(), per_view_errors=per_view,
         std_intrinsics_left=std_opencv_order(names, std_l, tie, model.model),
         std_intrinsics_right=std_opencv_order(names, std_r, tie, model.model),
         std_om=std[2 * n:2 * n + 3], std_T=std[2 * n + 3:],
-        std_extrinsics=np.sqrt(np.clip(np.diagonal(cov_p, axis1=1, axis2=2), 0, None)),
         covariance=cov, param_names=pnames, sigma=float(np.sqrt(s2)), converged=converged,
         reason=reason, iterations=int(sol.iterations), image_size=size, distortion=distortion,
         residuals_left=[e_all[i, :c] for i, c in enumerate(counts)],
         residuals_right=[e_all[i, P:P + c] for i, c in enumerate(counts)],
         std_skew_left=float(std_l[4]), std_skew_right=float(std_r[4]), rejected=rejected,
         inliers_left=[used[i, :c] for i, c in enumerate(counts)],
-        inliers_right=[used[i, P:P + c] for i, c in enumerate(counts)])
+        inliers_right=[used[i, P:P + c] for i, c in enumerate(counts)],
+        _poses=(Vinv, sol.W, full_mask, s2, cov, c))
