@@ -293,6 +293,20 @@ def stereo_rectify(
     if len(size) != 2 or min(size) <= 1 or len(new_size) != 2 or min(new_size) <= 0:
         raise ValueError(f"image sizes must be (width, height) > 1, got {image_size}, "
                          f"{new_image_size}")
+    # Each camera's epipole (the image of the other's centre) must lie outside its image: a
+    # baseline that points into the field of view (a rig looking along its baseline) has no planar
+    # rectification, and the rectifying rotations come out turned by about 90 degrees (OpenCV
+    # returns them without a word).
+    for K, C, which in ((K1, -rodrigues(om).T @ T, "left"), (K2, T, "right")):
+        e = K @ C
+        z = jnp.where(e[2] != 0, e[2], 1.0)
+        u, v = e[0] / z, e[1] / z
+        inside = (e[2] != 0) & (u >= 0) & (u <= size[0]) & (v >= 0) & (v <= size[1])
+        got = f" (at pixel ({float(u):.0f}, {float(v):.0f}))" if _checks.is_concrete(u) else ""
+        T = _checks.require(T, ~inside, (
+            f"stereo_rectify: the baseline points into the {which} camera's view: its epipole{got} "
+            f"lies inside the {size[0]} x {size[1]} image, and no planar rectification exists "
+            "(the cameras look along the baseline); check R and T (X_right = R X_left + T)"))
     if _checks.is_concrete(alpha) and not np.isfinite(alpha):  # (NaN behaved as -1)
         raise ValueError(f"alpha must be a finite number (-1, or in [0, 1]), got {alpha}")
     dtype = jnp.result_type(K1.dtype, K2.dtype, D1.dtype, D2.dtype, om.dtype, T.dtype)

@@ -87,6 +87,26 @@ def test_stereo_rectify_alpha_without_distortion_and_new_size():
             assert np.max(np.abs(np.asarray(mine) - np.array(theirs))) <= 1
 
 
+def test_stereo_rectify_baseline_into_the_view_is_an_error():
+    # A rig looking along its baseline (an epipole inside the image) has no planar rectification:
+    # OpenCV returns rotations turned by 60-90 degrees without a word.
+    K1, d1, K2, d2, R, _ = random_rig(3)
+    for T, which in (([-60.0, 0.0, 100.0], "left"), ([0.5, 0.2, -100.0], "left")):
+        with pytest.raises(ValueError, match=f"baseline points into the {which} camera's view: its "
+                                             r"epipole \(at pixel"):
+            stereo_rectify(K1, d1, K2, d2, SIZE, R, T)
+    # The right camera's alone: 100 mm to the left camera's right (its epipole at infinity), turned
+    # 75 degrees towards it.
+    Rr = cv2.Rodrigues(np.array([0.0, np.radians(75.0), 0.0]))[0]
+    with pytest.raises(ValueError, match="the right camera's view"):
+        stereo_rectify(K1, d1, K2, d2, SIZE, Rr, -Rr @ [100.0, 0.0, 0.0])
+    with pytest.raises(Exception, match="baseline points into"):  # (jitted: at run time)
+        jax.block_until_ready(jax.jit(lambda T: stereo_rectify(K1, d1, K2, d2, SIZE, R, T))(
+            jnp.array([0.5, 0.2, -100.0])))
+    # A converging rig with its baseline 27 degrees out of the image plane keeps its epipoles outside.
+    stereo_rectify(K1, d1, K2, d2, SIZE, np.eye(3), [-60.0, 1.0, 30.0])
+
+
 def test_rectification_maps_match_opencv():
     K1, d1, K2, d2, R, T = random_rig(7)
     R1, R2, P1, P2, Q = stereo_rectify(K1, d1, K2, d2, SIZE, R, T)
