@@ -42,11 +42,16 @@ def _enable_cache():
 
 def _common(p: argparse.ArgumentParser):
     from .calibrate import DISTORTIONS, FIX_GROUPS, LOSSES, OPENCV_NAMES
+    from .corners import SUBPIX_WINDOW_MAX_SPACING
 
     p.add_argument("--pattern", required=True, help="inner corners WxH, e.g. 9x6")
     p.add_argument("--square", required=True, type=float, help="square size (sets the units of T)")
     p.add_argument("--window", type=int, default=5,
-                   help="cornerSubPix half window in px (Bouguet's wintx; default 5; 0: none)")
+                   help="cornerSubPix half window in px (Bouguet's wintx; default 5; 0: none); the "
+                   "search window is 2*window+1 px, and a warning names the images where it is wider "
+                   f"than {SUBPIX_WINDOW_MAX_SPACING:g} x the smallest spacing between neighbouring "
+                   "corners (the refined corners can be pulled toward their neighbours) and suggests "
+                   "a smaller window")
     p.add_argument("--distortion", default="opencv5", choices=list(DISTORTIONS),
                    help="lens model (default opencv5: k1 k2 p1 p2 k3)")
     names = ["cx", "cy", "aspect_ratio", *FIX_GROUPS, "distortion", *OPENCV_NAMES]
@@ -122,12 +127,21 @@ def _check_args(args) -> tuple[int, int]:
 
 
 def _detect(images, args, out):
-    from .corners import find_chessboard_corners
+    import warnings
+
+    from .corners import SubpixWindowWarning, find_chessboard_corners
 
     progress = False if args.no_progress else None
-    det = find_chessboard_corners(images, args.pattern, window=args.window, progress=progress)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", SubpixWindowWarning)
+        det = find_chessboard_corners(images, args.pattern, window=args.window, progress=progress)
     for path, why in det.skipped:
         print(f"  skipped {path}: {why}", file=out)
+    for w in caught:  # a too-wide --window as a line on stderr, not as a Python warning
+        if issubclass(w.category, SubpixWindowWarning):
+            print(f"warning: {w.message}", file=sys.stderr)
+        else:  # (any other warning goes on as it came)
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     return det
 
 

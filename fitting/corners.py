@@ -3,7 +3,8 @@
 Detection is `cv2.findChessboardCornersSB` (the sector-based detector, robust to blur and lighting),
 refined by `cv2.cornerSubPix` with a `(2 window + 1)`-pixel search window: `window` is the half-size,
 the meaning of Bouguet's `wintx`/`winty` and of OpenCV's `winSize`. Images where the whole board is
-not found are skipped and listed, never half-used.
+not found are skipped and listed, never half-used. A search window too wide for the corner spacing
+(see `SUBPIX_WINDOW_MAX_SPACING`) draws a `SubpixWindowWarning` that names the images.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import dataclasses
 import glob
 import os
 import sys
+import warnings
 
 import numpy as np
 
@@ -104,6 +106,56 @@ def _progress(i, n, name, stream):
 
 UNREADABLE = "could not read the image"
 
+# The widest cornerSubPix search window, `2 window + 1` px, as a fraction of the smallest distance
+# between neighbouring corners (along a row or a column of the detected grid) in an image. A wider
+# window takes in the neighbouring corner's gradients and pulls the refined corner toward it, which
+# biases the calibration. Measured on Bouguet's stereo images (smallest spacing 21.6 px left, 20.9 px
+# right) and on copies scaled by 0.5 and 0.75: the calibration leaves its small-window value (fx
+# moves by about its standard deviation or more, the rms grows) once the window exceeds about 0.9 of
+# that spacing, e.g. window 10 (21 px) on the left images: fx 534.3 +- 0.7, 536.5 at window 11, against
+# 533.1 at windows 5 to 8.
+SUBPIX_WINDOW_MAX_SPACING = 0.9
+
+
+class SubpixWindowWarning(UserWarning):
+    """The cornerSubPix search window is wider than the corner spacing allows (the refined corners
+    may be pulled toward their neighbours); the refinement still runs."""
+
+
+def neighbour_spacing(corners, pattern_size) -> float:
+    """The smallest distance in pixels between corners adjacent along a row or a column of the
+    `(W, H)` grid, for `(W*H, 2)` corners in OpenCV's detection order (row-major, W per row)."""
+    w, h = (int(x) for x in pattern_size)
+    g = np.asarray(corners, float).reshape(h, w, 2)
+    along_rows = np.linalg.norm(np.diff(g, axis=1), axis=-1)
+    along_cols = np.linalg.norm(np.diff(g, axis=0), axis=-1)
+    return float(min(along_rows.min(), along_cols.min()))
+
+
+def _max_window(spacing: float) -> int:
+    """The largest half window whose search window fits the spacing (`SUBPIX_WINDOW_MAX_SPACING`)."""
+    return max(0, int(np.floor((SUBPIX_WINDOW_MAX_SPACING * spacing - 1) / 2)))
+
+
+def _warn_window(window: int, spacings) -> None:
+    """Warn when the search window is too wide for the corner spacing of some images.
+
+    `spacings`: `(path, smallest neighbour spacing)` of the used images."""
+    size = 2 * window + 1
+    tight = sorted(((d, path) for path, d in spacings if size > SUBPIX_WINDOW_MAX_SPACING * d))
+    if not tight:
+        return
+    shown = ", ".join(f"{os.path.basename(path)} {d:.1f} px" for d, path in tight[:5])  # (closest first)
+    more = f" and {len(tight) - 5} more" if len(tight) > 5 else ""
+    suggest = _max_window(tight[0][0])
+    hint = (f"use window {suggest} or less (--window {suggest})" if suggest > 0 else
+            "use window 0 (no refinement) or images where the board is larger")
+    warnings.warn(
+        f"the cornerSubPix search window ({size} px: window {window}, 2 * {window} + 1) is wider than "
+        f"{SUBPIX_WINDOW_MAX_SPACING:g} x the smallest spacing between neighbouring corners in "
+        f"{len(tight)} of {len(spacings)} images ({shown}{more}): the refined corners can be pulled "
+        f"toward their neighbours and bias the calibration; {hint}", SubpixWindowWarning, stacklevel=3)
+
 
 def _load_gray(path):
     import cv2
@@ -133,6 +185,9 @@ def find_chessboard_corners(
     - `images`: a glob pattern, a folder, a file, or a list of them.
     - `pattern_size`: `(W, H)` inner corners (OpenCV's patternSize; `"9x6"` works too).
     - `window`: `cornerSubPix` half window in pixels (search window `2 window + 1`); 0 skips refinement.
+      A `SubpixWindowWarning` names the images where the search window is wider than
+      `SUBPIX_WINDOW_MAX_SPACING` (0.9) times the smallest spacing between neighbouring detected
+      corners (measured before refinement), and suggests a window; the refinement still runs.
     - `progress`: print a progress bar on stderr (default: when stderr is a terminal).
     - `detector`: `"sb"` (`findChessboardCornersSB`) or `"classic"` (`findChessboardCorners`).
 
@@ -170,16 +225,19 @@ def find_chessboard_corners(
             skipped.append((path, "no complete board found"))
             continue
         c = c.astype(np.float32)
+        spacing = neighbour_spacing(c.reshape(-1, 2), pattern_size)  # (before the refinement)
         if window > 0:
             c = cv2.cornerSubPix(img, c, (window, window), (-1, -1), crit)
-        found.append((path, hw, c.reshape(-1, 2).astype(float)))
+        found.append((path, hw, c.reshape(-1, 2).astype(float), spacing))
     _progress(len(files), len(files), "done", stream)
-    sizes = [hw for _, hw, _ in found]
+    sizes = [hw for _, hw, _, _ in found]
     size = max(sizes, key=sizes.count) if sizes else (0, 0)  # (the first of the most common)
     skipped += [(path, f"image size {hw} differs from the other images' {size}")
-                for path, hw, _ in found if hw != size]
+                for path, hw, _, _ in found if hw != size]
     order = {path: i for i, path in enumerate(files)}
     skipped.sort(key=lambda item: order[item[0]])
-    kept = [(path, c) for path, hw, c in found if hw == size]
+    kept = [(path, c) for path, hw, c, _ in found if hw == size]
+    if window > 0:  # (only the used images: a skipped one biases nothing)
+        _warn_window(window, [(path, d) for path, hw, _, d in found if hw == size])
     return Detections(image_points=[c for _, c in kept], used=[p for p, _ in kept], skipped=skipped,
                       image_size=size, pattern_size=pattern_size)
