@@ -27,13 +27,17 @@ class Camera(eqx.Module):
         uv = self.project_xyz(points[..., 0], points[..., 1], points[..., 2])
         return uv, jnp.isfinite(uv[..., 0])
 
-    def project_xyz(self, X, Y, Z) -> Float[Array, "*batch 2"]:
+    def project_xyz(self, X, Y, Z, fold2=None) -> Float[Array, "*batch 2"]:
         """`project` on separate coordinate arrays, returning only the pixels (NaN where invalid).
 
         One output keeps the whole projection a single fused pass over memory under XLA; a second
         output (the mask) made it about twice as slow, so the mask is read off the NaNs instead.
+        `fold2`: the square of the lens model's fold radius (`diffcam.undistort.fold_radius`); points
+        at or beyond it are invalid too (None: not tested).
         """
         valid = (Z > 0) & jnp.isfinite(X) & jnp.isfinite(Y) & jnp.isfinite(Z)
+        if fold2 is not None:
+            valid = valid & (X * X + Y * Y < fold2 * (Z * Z))
         iz = 1.0 / jnp.where(valid, Z, 1.0)
         xd, yd = self.distortion.distort_xy(jnp.where(valid, X, 0.0) * iz,
                                             jnp.where(valid, Y, 0.0) * iz)

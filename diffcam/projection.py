@@ -25,6 +25,7 @@ from .camera import Camera
 from .distortion import MODELS, OPENCV_COUNTS, make_distortion
 from .pinhole import Intrinsics
 from .rotation import rodrigues
+from .undistort import fold_radius
 
 __all__ = ["camera_from_opencv", "init_undistort_rectify_map", "project_points", "undistort_points"]
 
@@ -116,19 +117,22 @@ def _project(points, rvec, tvec, K, D, model, throw):
     camera = _build_camera(K, D, model, dtype)
     rvec, t, P = rvec.astype(dtype), tvec.astype(dtype), points.astype(dtype)
     R = rvec if rvec.ndim == 2 else rodrigues(rvec)
+    # Past the first fold of the lens model (a strong barrel lens: the distorted radius turns back),
+    # a point would land where a point nearer the axis does: a plausible pixel, but not this point's.
+    fold2 = fold_radius(camera.distortion) ** 2
     # Parameters are finished before the per-point pass (the barrier stops XLA from re-deriving them
     # inside the loop, which cost ~2x), and the rotation is written out elementwise so that it fuses
     # with the projection into one pass over memory (an einsum is a separate dot over the batch).
-    camera, R, t = lax.optimization_barrier((camera, R, t))
+    camera, R, t, fold2 = lax.optimization_barrier((camera, R, t, fold2))
     x, y, z = P[..., 0], P[..., 1], P[..., 2]
     X = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z + t[0]
     Y = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z + t[1]
     Z = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + t[2]
     if not throw:
-        return camera.project_xyz(X, Y, Z)
+        return camera.project_xyz(X, Y, Z, fold2)
     # Behind a control-flow fence, so that the error check's reduction is not fused into (and does not
     # slow down) the per-point pass.
-    uv = fenced(jnp.isfinite(camera.intrinsics.fx), lambda: camera.project_xyz(X, Y, Z))
+    uv = fenced(jnp.isfinite(camera.intrinsics.fx), lambda: camera.project_xyz(X, Y, Z, fold2))
     return _raise_where_invalid(uv, _BEHIND)
 
 
@@ -148,8 +152,10 @@ def _raise_where_invalid(out, message: str):
     return eqx.error_if(out, ~jnp.isfinite(out[..., 0]), message)
 
 
-_BEHIND = ("project_points: some points are behind the camera (Z <= 0) or not finite; pass "
-           "return_valid=True to get a per-point validity mask instead of this error")
+_BEHIND = ("project_points: some points are behind the camera (Z <= 0), beyond the lens model's "
+           "fold (the field angle past which its distorted radius turns back: "
+           "diffcam.undistort.fold_radius) or not finite; pass return_valid=True to get a per-point "
+           "validity mask instead of this error")
 
 
 def project_points(
@@ -172,8 +178,11 @@ def project_points(
     - `camera_matrix`: 3x3 `K`; `K[0, 1]` is the skew (OpenCV ignores it, diffcam does not).
     - `dist_coeffs`: OpenCV's 4, 5, 8, 12 or 14 coefficients (or None), or fisheye's 4.
     - `model`: `"opencv"` or `"fisheye"`.
-    - `return_valid`: if False, a point behind the camera (`Z <= 0`) or with non-finite coordinates
-      raises an error; if True, the function returns `(pixels, valid)` and invalid pixels are NaN.
+    - `return_valid`: if False, a point behind the camera (`Z <= 0`), beyond the lens model's fold
+      (`diffcam.undistort.fold_radius`: the field angle past which the distorted radius of a strong
+      barrel model turns back, so that the point would land on the pixel of one nearer the axis;
+      OpenCV returns that pixel) or with non-finite coordinates raises an error; if True, the
+      function returns `(pixels, valid)` and invalid pixels are NaN.
 
     **Returns:** `(..., 2)` pixels (and the `(...)` validity mask with `return_valid=True`), in the
     promoted dtype of the inputs (float64 only when x64 is enabled).
@@ -272,12 +281,14 @@ def _rectify_map(K, D, R, newK, model, size):
     W = iR[2, 0] * u + iR[2, 1] * v + iR[2, 2]
     ahead = W > 0
     Ws = jnp.where(ahead, W, 1.0)
+    ahead = ahead & (X * X + Y * Y < fold_radius(camera.distortion) ** 2 * (W * W))
     xd, yd = camera.distortion.distort_xy(X / Ws, Y / Ws)
     K_ = camera.intrinsics
     mx = K_.fx * xd + K_.skew * yd + K_.cx
     my = K_.fy * yd + K_.cy
-    # Rays that leave through the back of the camera map nowhere: -1 is outside every image, so
-    # cv2.remap fills them with the border value.
+    # Rays that leave through the back of the camera, or past the lens model's fold (see `_project`),
+    # map nowhere: -1 is outside every image, so cv2.remap fills them with the border value (OpenCV
+    # maps the latter to the pixels of rays nearer the axis).
     mx, my = jnp.where(ahead, mx, -1.0), jnp.where(ahead, my, -1.0)
     return mx.astype(jnp.float32), my.astype(jnp.float32)
 

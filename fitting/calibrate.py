@@ -575,6 +575,8 @@ class CalibrationResult:
     - `per_view_errors` (V,): per-view RMS (px).
     - `std_intrinsics`: 1-sigma in OpenCV's calibrateCameraExtended order (18 values; fisheye: 8,
       `fx, fy, cx, cy, k1..k4`); fixed parameters have 0. `std_skew`: the skew's (0 if fixed).
+      With the aspect ratio fixed, `fx` is free and `fy = a fx`: both have their sigma (`fy`'s is
+      `a` times `fx`'s), where OpenCV, which frees `fy` and derives `fx`, reports 0 for `fx`.
     - `std_extrinsics` (V x 6): 1-sigma of `[rvec, tvec]` per view (computed on first use).
     - `covariance`: covariance of the shared block (`param_names` order, fixed rows/columns 0);
       `full_covariance()` gives the covariance of every parameter (shared block, then the poses).

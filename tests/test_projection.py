@@ -8,6 +8,7 @@ import pytest
 from jax.test_util import check_grads
 
 import diffcam
+from diffcam.undistort import fold_radius
 
 N = 64
 
@@ -149,6 +150,42 @@ def test_points_behind_the_camera():
     g = jax.grad(lambda P: jnp.nansum(diffcam.project_points(P, np.zeros(3), np.zeros(3), K, D,
                                                              return_valid=True)[0]))(jnp.asarray(X))
     assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_points_past_the_lens_fold():
+    # A strong barrel lens (k1 = -0.4): the distorted radius r (1 - 0.4 r^2) peaks at r = 0.913
+    # (42.4 degrees off axis) and turns back. OpenCV projects a ray at 47.7 degrees to u = 603.8,
+    # inside the 640 x 480 image, on the pixel of a ray at about 35 degrees: a plausible wrong pixel.
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    D = np.array([-0.4, 0, 0, 0, 0])
+    rf = float(fold_radius(diffcam.camera_from_opencv(K, D).distortion))
+    assert abs(rf - np.sqrt(1 / 1.2)) < 1e-5
+    P = np.c_[[0.5, 0.9, 1.1, 1.3], np.zeros(4), np.ones(4)]
+    ref = cv2.projectPoints(P, np.zeros(3), np.zeros(3), K, D)[0][:, 0]
+    with pytest.raises(Exception, match="beyond the lens model's fold"):
+        jax.block_until_ready(diffcam.project_points(P, np.zeros(3), np.zeros(3), K, D))
+    uv, valid = diffcam.project_points(P, np.zeros(3), np.zeros(3), K, D, return_valid=True)
+    np.testing.assert_array_equal(np.asarray(valid), [True, True, False, False])
+    np.testing.assert_allclose(np.asarray(uv)[:2], ref[:2], atol=1e-9)
+    assert np.all(np.isnan(np.asarray(uv)[2:]))
+    # OpenCV's pixel for the ray past the fold is that of a ray inside it.
+    rd = 1.1 * (1 - 0.4 * 1.1**2)
+    r_in = min(np.roots([-0.4, 0, 1, -rd]).real, key=lambda r: abs(r - 0.7))
+    assert 0 < r_in < rf and 0 <= ref[2, 0] < 640
+    np.testing.assert_allclose(diffcam.project_points([r_in, 0, 1.0], np.zeros(3), np.zeros(3), K, D),
+                               ref[2], atol=1e-6)
+    # The undistortion map of a wider rectified view: the pixels whose rays lie past the fold map
+    # nowhere (-1, the border); OpenCV maps them into the image.
+    newK = np.array([[250.0, 0, 320], [0, 250, 240], [0, 0, 1]])
+    mx, my = (np.asarray(m) for m in diffcam.init_undistort_rectify_map(K, D, None, newK, (640, 480)))
+    rx, ry = cv2.initUndistortRectifyMap(K, D, None, newK, (640, 480), cv2.CV_32FC1)
+    v, u = np.mgrid[0:480, 0:640]
+    past = np.hypot((u - 320) / 250, (v - 240) / 250) >= rf
+    assert 0 < past.mean() < 0.5
+    assert np.all(mx[past] == -1) and np.all(my[past] == -1)
+    inside = ~past & (np.hypot((u - 320) / 250, (v - 240) / 250) < rf - 1e-3)
+    assert np.max(np.abs(mx[inside] - rx[inside])) < 1e-2
+    assert np.mean((rx[past] >= 0) & (rx[past] < 640) & (ry[past] >= 0) & (ry[past] < 480)) > 0.5
 
 
 def test_bad_input_raises_clear_errors():
