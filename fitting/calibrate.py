@@ -580,7 +580,8 @@ class CalibrationResult:
     - `std_extrinsics` (V x 6): 1-sigma of `[rvec, tvec]` per view (computed on first use).
     - `covariance`: covariance of the shared block (`param_names` order, fixed rows/columns 0);
       `full_covariance()` gives the covariance of every parameter (shared block, then the poses).
-    - `sigma`: the estimated per-coordinate noise (px).
+    - `sigma`: the estimated per-coordinate noise (px); for a robust loss, the scale that makes
+      `covariance` honest (`robust_s2`), the noise where no corner is beyond `loss_scale`.
     - `converged`, `reason`, `iterations`: the solver's verdict and stop reason.
     - `residuals`: per view `(n_i, 2)` projected minus observed (rejected corners' too, at the
       solution that left them out); `inliers`: per view bool masks;
@@ -1098,6 +1099,57 @@ def _drho_np(s, loss, c):
     return np.ones_like(s)
 
 
+def _dpsi_np(s, w, loss, c):
+    """`rho'(s) + s rho''(s)` from the weights `w = rho'(s)`: the mean over a point's 2 coordinates
+    of the derivative of its influence `rho'(s) e` (`rho' I + 2 rho'' e e^T`, isotropic errors)."""
+    if loss == "huber":  # (c / |e| beyond c: half the weight, as the radial derivative is 0)
+        return np.where(s <= c * c, w, 0.5 * w)
+    if loss == "cauchy":
+        return w * w
+    if loss == "soft_l1":
+        return w * w * w * (1.0 + 0.5 * s / (c * c))
+    if loss == "arctan":
+        z = s / (c * c)
+        return (1.0 - z * z) * w * w
+    return w
+
+
+def robust_s2(s, loss, c, dof):
+    """The factor `sigma^2` that makes `sigma^2 S^-1` the covariance of a robust fit (`S` the
+    robust-reweighted normal equations' Schur complement), from the squared error norms `s` of the
+    points used: the first of Huber's estimates for M-estimators (Robust Statistics, 1981, sec. 7.6),
+    `K^2 [sum psi^2 / dof] / mean(psi')^2 (J^T J)^-1`, with `(J^T J)^-1 ~ mean(rho') S^-1`.
+
+    Per point (a 2-vector `e`, `s = |e|^2`) the estimating equations are `sum J^T rho'(s) e`: the
+    influence `psi = rho'(s) e` has `|psi|^2 = rho'^2 s` over its 2 coordinates and `psi'` is
+    `_dpsi_np`; `K = 1 + (p / n) var(psi') / mean(psi')^2` (`n` coordinates, `p = n - dof`
+    parameters). `sum rho' s / dof` (the factor before) took an outlier's pull `rho' s` (`c |e|`
+    for Huber) for its variance (`c^2`): with 5 % of the corners 20 px off, Huber's sigmas were
+    2.1-2.3x too large (500 draws, 13 views); this brings huber, cauchy, soft_l1 and arctan to
+    0.93-1.09 of the empirical sigma (fx, cx, k1; 300-1600 draws), with and without outliers.
+    For Huber's loss with no point beyond `c` it is the l2 factor (to rounding). NaN where
+    `mean(psi') <= 0` (arctan with most points beyond `c`: the mean curvature is not that of a
+    minimum)."""
+    n = s.size
+    w = _drho_np(s, loss, c)
+    d = _dpsi_np(s, w, loss, c)
+    md = float(d.sum()) / n if n else np.nan
+    if not (dof > 0 and md > 0):
+        return np.nan
+    K = 1.0 + (2 * n - dof) / (2 * n) * (float(d @ d) / n / md**2 - 1.0)
+    return K * K * float((w * w) @ s) / dof * (float(w.sum()) / n) / md**2
+
+
+def robust_verdict(converged, reason, s2, loss, dof):
+    """`verdict`'s `(converged, reason)`, not converged where a robust loss's covariance scale
+    (`robust_s2`) is not defined: the sigmas would be reported as 0."""
+    if converged and loss != "l2" and dof > 0 and not np.isfinite(s2):
+        return False, (f"not determined: the {loss} loss's mean curvature at the solution is not "
+                       "positive (most corners lie beyond loss_scale), so its covariance, and every "
+                       "sigma, is not defined; raise loss_scale")
+    return converged, reason
+
+
 def settle_sigma_tol(solve, sol, mask, max_iter):
     """`sol` and its `_schur_parts`; continued without the sigma_tol test when that test stopped it
     but the last step's damping held a direction back (`damping_negligible`: a nearly singular
@@ -1124,13 +1176,15 @@ def _mono_result(model, tie, names, mask, sol, w, counts, size, distortion, loss
     total = float(sq.sum())
     rms = float(np.sqrt(total / n_used)) if n_used else float("nan")
     per_view = np.sqrt(sq.sum(1) / np.maximum(per_point, 1))
-    wsq = total if loss == "l2" else float(np.sum(_drho_np(sq, loss, loss_scale) * sq))
     n_par = int(mask.sum()) + poses.shape[0] * poses.shape[1]
     dof = 2 * n_used - n_par
-    s2 = wsq / dof if dof > 0 else np.nan
+    if loss == "l2":
+        s2 = total / dof if dof > 0 else np.nan
+    else:
+        s2 = robust_s2(sq[used], loss, loss_scale, dof)
     U, V, W = (np.asarray(x) for x in (sol.U, sol.V, sol.W))
     cov, rcond, Vinv = _schur_cov(U, V, W, mask, s2 if np.isfinite(s2) else 0.0, parts)
-    converged, reason = verdict(sol, rcond, dof)
+    converged, reason = robust_verdict(*verdict(sol, rcond, dof), s2, loss, dof)
     std_a = np.sqrt(np.clip(np.diag(cov), 0, None))
     if tie:
         std_a[1] = a[1] * std_a[0]

@@ -57,9 +57,10 @@ holds the weak directions back, and the undamped step, the distance to the minim
 longer (the review found stops 1e-3 of the cost above the minimum): the test is off by default here,
 and `calibrate_camera` and `stereo_calibrate`, which set `sigma_tol = 5e-4`, check at the end that the
 damping changed no direction by more than 10 % (`fitting.calibrate.damping_negligible`) and otherwise
-go on without it. For a robust loss, `cost / dof` is at least the reported `sigma^2` (the loss is
-concave: 1.4-2.3x with 10 % outliers at 50 px in the review's runs), so the bound is looser by the
-square root of that ratio.
+go on without it. For a robust loss, `cost / dof` is within a few % of the reported `sigma^2`
+(`fitting.calibrate.robust_s2`) without outliers (0.96-1.0 at 13 views and 0.3 px noise), and larger
+with them (an outlier adds more to the loss than to the variance: 1.4x for arctan to 9.5x for huber
+with 5 % of the corners 20 px off), so the bound is looser by the square root of that ratio.
 
 The steps after the next add to the distance: a fraction `r / (1 - r)` of it if the iteration
 contracts by `r` per step. On the benchmark's synthetic views the distance to the minimum (in sigmas,

@@ -288,14 +288,18 @@ def stereo_calibrate(
     rms = float(np.sqrt(sq.sum() / n_used))
     per_view = np.stack([np.sqrt(sq[:, :P].sum(1) / used[:, :P].sum(1)),
                          np.sqrt(sq[:, P:].sum(1) / used[:, P:].sum(1))], axis=1)
-    from .calibrate import _drho_np
+    from .calibrate import _drho_np, robust_s2, robust_verdict
 
-    wsq = float(np.sum(np.where(used, _drho_np(sq, loss, loss_scale) * sq, 0.0)))
     dof = 2 * n_used - int(full_mask.sum()) - 6 * len(obj)
-    s2 = wsq / dof if dof > 0 else 0.0
-    cov, rcond, Vinv = _schur_cov(sol.U, sol.V, sol.W, full_mask, s2, parts)
+    if loss == "l2":
+        wsq = float(np.sum(np.where(used, _drho_np(sq, loss, loss_scale) * sq, 0.0)))
+        s2 = wsq / dof if dof > 0 else 0.0
+    else:
+        s2 = robust_s2(sq[used], loss, loss_scale, dof) if dof > 0 else 0.0
+    cov, rcond, Vinv = _schur_cov(sol.U, sol.V, sol.W, full_mask, s2 if np.isfinite(s2) else 0.0,
+                                  parts)
     std = np.sqrt(np.clip(np.diag(cov), 0, None))
-    converged, reason = verdict(sol, rcond, dof)
+    converged, reason = robust_verdict(*verdict(sol, rcond, dof), s2, loss, dof)
     poses = uncentre_poses(np.asarray(sol.views), c)
     baseline, distance = float(np.linalg.norm(a[2 * n + 3:])), float(
         np.median(np.linalg.norm(poses[:, 3:], axis=1)))

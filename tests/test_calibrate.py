@@ -650,6 +650,42 @@ def test_monte_carlo_sigma_is_honest():
     assert np.all((ratio > 0.8) & (ratio < 1.25)), ratio
 
 
+@pytest.mark.parametrize("loss", ["huber", "cauchy"])
+def test_monte_carlo_robust_sigma_is_honest(loss):
+    # As above, with 5 % of the corners 20 px off in random directions (fresh each draw): the robust
+    # sigmas (Huber's correction, `calibrate.robust_s2`) match the spread. Huber's were 2.1-2.3x too
+    # large with sum(rho' s) / dof (an outlier's pull c |e| taken for its variance c^2). 200 draws:
+    # the outliers make the estimates heavy-tailed (kurtosis ~4 for k1), and 100 draws put k1's
+    # ratio anywhere in 0.94-1.33 (24 seeds; 1.02-1.09 over 1600 draws).
+    poses = synthetic_poses(N_VIEWS, seed=11)
+    rng = np.random.default_rng(3)
+    est, std = [], []
+    for k in range(200):
+        obj, img = synthetic_views(N_VIEWS, seed=100 + k, noise=0.3, poses=poses)
+        for q in rng.choice(N_VIEWS * 54, size=int(0.05 * N_VIEWS * 54), replace=False):
+            ang = rng.uniform(0, 2 * np.pi)
+            img[q // 54][q % 54] += 20.0 * np.array([np.cos(ang), np.sin(ang)])
+        r = calibrate_camera(obj, img, SIZE, loss=loss, loss_scale=1.0)
+        est.append([r.camera_matrix[0, 0], r.camera_matrix[0, 2], r.dist_coeffs[0]])
+        std.append(r.std_intrinsics[[0, 2, 4]])
+    ratio = np.std(est, axis=0, ddof=1) / np.mean(std, axis=0)
+    print(f"{loss}, 5 % outliers: empirical / reported sigma (fx, cx, k1):", ratio)
+    assert np.all((ratio > 0.8) & (ratio < 1.25)), ratio
+
+
+def test_robust_scale_undefined_is_flagged():
+    # For arctan with nearly every corner far beyond loss_scale, mean(psi') <= 0: the robust
+    # covariance scale is not defined (NaN), and the result says so rather than report sigmas of 0.
+    s = np.full(500, 100.0)
+    assert np.isnan(calibrate.robust_s2(s, "arctan", 1.0, 400))
+    assert np.isfinite(calibrate.robust_s2(s * 1e-4, "arctan", 1.0, 400))
+    # Huber with no corner beyond loss_scale: the l2 scale.
+    assert calibrate.robust_s2(s * 1e-3, "huber", 1.0, 400) == pytest.approx(0.1 * 500 / 400)
+    ok, why = calibrate.robust_verdict(True, "converged", np.nan, "arctan", 400)
+    assert not ok and "raise loss_scale" in why
+    assert calibrate.robust_verdict(True, "converged", 0.1, "arctan", 400) == (True, "converged")
+
+
 def test_float32_caller_setting_still_float64(views):
     import jax
 
