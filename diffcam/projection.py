@@ -111,6 +111,14 @@ def camera_from_opencv(camera_matrix, dist_coeffs=None, *, model: str = "opencv"
     return _build_camera(K, D, model, jnp.result_type(K.dtype, D.dtype))
 
 
+# The forward model's fold search (`fold_radius`): 64 field angles, refined three times (to 5e-6
+# degrees), as precise as undistortion's 1024 twice and about half its cost: 60-90 us a call on the
+# development machine against 120-190 (it is per call, not per point). Its first grid is 1.4 degrees
+# apart: a fold band narrower than that (the profile turning back and up again within it) can be
+# missed, where undistortion's (0.09 degrees) finds it.
+_FOLD_SEARCH = dict(grid=64, levels=3)
+
+
 @functools.partial(jax.jit, static_argnames=("model", "throw"))
 def _project(points, rvec, tvec, K, D, model, throw):
     dtype = jnp.result_type(points.dtype, rvec.dtype, tvec.dtype, K.dtype, D.dtype)
@@ -119,7 +127,7 @@ def _project(points, rvec, tvec, K, D, model, throw):
     R = rvec if rvec.ndim == 2 else rodrigues(rvec)
     # Past the first fold of the lens model (a strong barrel lens: the distorted radius turns back),
     # a point would land where a point nearer the axis does: a plausible pixel, but not this point's.
-    fold2 = fold_radius(camera.distortion) ** 2
+    fold2 = fold_radius(camera.distortion, **_FOLD_SEARCH) ** 2
     # Parameters are finished before the per-point pass (the barrier stops XLA from re-deriving them
     # inside the loop, which cost ~2x), and the rotation is written out elementwise so that it fuses
     # with the projection into one pass over memory (an einsum is a separate dot over the batch).
@@ -281,7 +289,7 @@ def _rectify_map(K, D, R, newK, model, size):
     W = iR[2, 0] * u + iR[2, 1] * v + iR[2, 2]
     ahead = W > 0
     Ws = jnp.where(ahead, W, 1.0)
-    ahead = ahead & (X * X + Y * Y < fold_radius(camera.distortion) ** 2 * (W * W))
+    ahead = ahead & (X * X + Y * Y < fold_radius(camera.distortion, **_FOLD_SEARCH) ** 2 * (W * W))
     xd, yd = camera.distortion.distort_xy(X / Ws, Y / Ws)
     K_ = camera.intrinsics
     mx = K_.fx * xd + K_.skew * yd + K_.cx
