@@ -22,7 +22,9 @@ class Camera(eqx.Module):
     ) -> tuple[Float[Array, "*batch 2"], Bool[Array, "*batch"]]:
         """Camera-frame points -> pixels, and a validity mask (`Z > 0` and every value finite).
 
-        Invalid pixels are NaN; their gradients are zero, not NaN.
+        Invalid pixels are NaN; their gradients are zero, not NaN. Points past the lens model's fold
+        are not tested here (the calibration solvers' model, where the search would cost every
+        evaluation): `diffcam.project_points` tests them, or `project_xyz` with `fold2`.
         """
         uv = self.project_xyz(points[..., 0], points[..., 1], points[..., 2])
         return uv, jnp.isfinite(uv[..., 0])

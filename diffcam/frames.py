@@ -62,7 +62,8 @@ def project_base_points(
     - `camera_matrix`, `dist_coeffs`, `model`: the camera, as for `diffcam.project_points`.
     - `T_base_ee`: `(4, 4)` arm pose; `T_ee_cam`: `(4, 4)` hand-eye transform (identity if None).
 
-    **Returns:** `(N, 2)` pixels; a point behind the camera raises (see `project_points`).
+    **Returns:** `(N, 2)` pixels; a point behind the camera or past the lens model's fold raises
+    (see `project_points`).
     """
     T_cam_base = inverse(camera_pose_in_base(T_base_ee, T_ee_cam))
     return project_points(points_base, T_cam_base[..., :3, :3], T_cam_base[..., :3, 3],

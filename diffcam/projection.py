@@ -111,12 +111,13 @@ def camera_from_opencv(camera_matrix, dist_coeffs=None, *, model: str = "opencv"
     return _build_camera(K, D, model, jnp.result_type(K.dtype, D.dtype))
 
 
-# The forward model's fold search (`fold_radius`): 64 field angles, refined three times (to 5e-6
-# degrees), as precise as undistortion's 1024 twice and about half its cost: 60-90 us a call on the
-# development machine against 120-190 (it is per call, not per point). Its first grid is 1.4 degrees
-# apart: a fold band narrower than that (the profile turning back and up again within it) can be
-# missed, where undistortion's (0.09 degrees) finds it.
-_FOLD_SEARCH = dict(grid=64, levels=3)
+# The forward model's fold search (`fold_radius`): 64 field angles, refined four times (to
+# 89.9 / 64^4 = 5e-6 degrees, finer than undistortion's 1024 twice, 9e-5), at about half its cost
+# (60-90 us a call on the development machine for three refinements, against 120-190; it is per
+# call, not per point). Its first grid is 1.4 degrees apart: a fold band narrower than that (the
+# profile turning back and up again within it) can be missed, where undistortion's (0.09 degrees)
+# finds it.
+_FOLD_SEARCH = dict(grid=64, levels=4)
 
 
 @functools.partial(jax.jit, static_argnames=("model", "throw"))

@@ -293,7 +293,8 @@ def stereo_rectify(
     if len(size) != 2 or min(size) <= 1 or len(new_size) != 2 or min(new_size) <= 0:
         raise ValueError(f"image sizes must be (width, height) > 1, got {image_size}, "
                          f"{new_image_size}")
-    # Each camera's epipole (the image of the other's centre) must lie outside its image: a
+    # Each camera's epipole (the image of the other's centre, by its camera matrix: distortion is
+    # not applied) must lie outside its image: a
     # baseline that points into the field of view (a rig looking along its baseline) has no planar
     # rectification, and the rectifying rotations come out turned by about 90 degrees (OpenCV
     # returns them without a word).

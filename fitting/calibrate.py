@@ -581,7 +581,8 @@ class CalibrationResult:
     - `covariance`: covariance of the shared block (`param_names` order, fixed rows/columns 0);
       `full_covariance()` gives the covariance of every parameter (shared block, then the poses).
     - `sigma`: the estimated per-coordinate noise (px); for a robust loss, the scale that makes
-      `covariance` honest (`robust_s2`), the noise where no corner is beyond `loss_scale`.
+      `covariance` honest (`robust_s2`): the noise for Huber's loss where no corner is beyond
+      `loss_scale`, and close to it (within about 10 % at noise 0.3 loss_scale) for the smooth ones.
     - `converged`, `reason`, `iterations`: the solver's verdict and stop reason.
     - `residuals`: per view `(n_i, 2)` projected minus observed (rejected corners' too, at the
       solution that left them out); `inliers`: per view bool masks;
@@ -1142,7 +1143,7 @@ def robust_s2(s, loss, c, dof):
 
 def robust_verdict(converged, reason, s2, loss, dof):
     """`verdict`'s `(converged, reason)`, not converged where a robust loss's covariance scale
-    (`robust_s2`) is not defined: the sigmas would be reported as 0."""
+    (`robust_s2`) is not defined (its sigmas are then NaN)."""
     if converged and loss != "l2" and dof > 0 and not np.isfinite(s2):
         return False, (f"not determined: the {loss} loss's mean curvature at the solution is not "
                        "positive (most corners lie beyond loss_scale), so its covariance, and every "
@@ -1183,7 +1184,10 @@ def _mono_result(model, tie, names, mask, sol, w, counts, size, distortion, loss
     else:
         s2 = robust_s2(sq[used], loss, loss_scale, dof)
     U, V, W = (np.asarray(x) for x in (sol.U, sol.V, sol.W))
-    cov, rcond, Vinv = _schur_cov(U, V, W, mask, s2 if np.isfinite(s2) else 0.0, parts)
+    # (An undefined robust scale gives NaN sigmas, with the reason; no noise estimate at all, l2
+    # with no degrees of freedom, sigmas of 0 with "not determined".)
+    cov, rcond, Vinv = _schur_cov(U, V, W, mask, s2 if np.isfinite(s2) or loss != "l2" else 0.0,
+                                  parts)
     converged, reason = robust_verdict(*verdict(sol, rcond, dof), s2, loss, dof)
     std_a = np.sqrt(np.clip(np.diag(cov), 0, None))
     if tie:

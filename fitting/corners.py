@@ -207,7 +207,7 @@ def find_chessboard_corners(
         raise ValueError(f"detector must be 'sb' or 'classic', got {detector!r}")
     files = expand_images(images)
     stream = sys.stderr if (progress if progress is not None else sys.stderr.isatty()) else None
-    found, skipped = [], []  # (path, size, corners) of every complete board
+    found, skipped = [], []  # (path, size, corners, corner spacing) of every complete board
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
     for i, path in enumerate(files):
         _progress(i, len(files), path, stream)

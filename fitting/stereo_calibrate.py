@@ -296,8 +296,7 @@ def stereo_calibrate(
         s2 = wsq / dof if dof > 0 else 0.0
     else:
         s2 = robust_s2(sq[used], loss, loss_scale, dof) if dof > 0 else 0.0
-    cov, rcond, Vinv = _schur_cov(sol.U, sol.V, sol.W, full_mask, s2 if np.isfinite(s2) else 0.0,
-                                  parts)
+    cov, rcond, Vinv = _schur_cov(sol.U, sol.V, sol.W, full_mask, s2, parts)  # (NaN: see robust_s2)
     std = np.sqrt(np.clip(np.diag(cov), 0, None))
     converged, reason = robust_verdict(*verdict(sol, rcond, dof), s2, loss, dof)
     poses = uncentre_poses(np.asarray(sol.views), c)

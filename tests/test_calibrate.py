@@ -243,6 +243,13 @@ def test_board_far_from_its_origin_and_a_view_out_of_order(views):
     C = res.full_covariance()
     n = len(res.param_names)
     np.testing.assert_allclose(np.sqrt(np.diag(C)[n:]).reshape(-1, 6), res.std_extrinsics, rtol=1e-9)
+    # The whole covariance, cross terms too, against the solve about the board's own origin.
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(calibrate, "target_centres", lambda X: None)
+        own = calibrate_camera(far, img, SIZE)
+    C0, d = own.full_covariance(), np.sqrt(np.diag(C))
+    d = np.where(d > 0, d, 1.0)  # (the fixed skew's row and column are 0)
+    assert np.max(np.abs(C - C0) / np.outer(d, d)) < 1e-4
     # A view whose corners are off by one in their order: the start cannot be evaluated there, and
     # the reason names that view (it blamed image_size and the camera matrix, before).
     bad = [p.copy() for p in img]
@@ -684,6 +691,15 @@ def test_robust_scale_undefined_is_flagged():
     ok, why = calibrate.robust_verdict(True, "converged", np.nan, "arctan", 400)
     assert not ok and "raise loss_scale" in why
     assert calibrate.robust_verdict(True, "converged", 0.1, "arctan", 400) == (True, "converged")
+
+
+def test_robust_scale_undefined_gives_nan_sigmas(views, monkeypatch):
+    # ... and every sigma is NaN then, not 0 (the shared block's were 0 next to NaN pose sigmas).
+    obj, img = views
+    monkeypatch.setattr(calibrate, "robust_s2", lambda *a: np.nan)
+    res = calibrate_camera(obj, img, SIZE, loss="huber")
+    assert not res.converged and "raise loss_scale" in res.reason
+    assert np.all(np.isnan(res.std_intrinsics[:5])) and np.all(np.isnan(res.std_extrinsics))
 
 
 def test_float32_caller_setting_still_float64(views):

@@ -1,5 +1,7 @@
 """stereo_calibrate on Bouguet's stereo example and synthetic rigs, against cv2.stereoCalibrate."""
 
+import importlib
+
 import cv2
 import numpy as np
 import pytest
@@ -81,11 +83,11 @@ def test_fix_intrinsic_keeps_cameras(bouguet):
         stereo_calibrate(obj, il, ir[:-1], (640, 480))
 
 
-def test_board_far_from_its_origin(bouguet):
+def test_board_far_from_its_origin(bouguet, monkeypatch):
     # The board's coordinates 3000 mm from their origin (a robot cell's frame): the same rig, the
     # same sigmas, and each pose moved by the lever arm, t' = t - R offset. (The solver works about
-    # each board's centroid, `calibrate.recentre_targets`: this checks the poses and their sigmas
-    # mapped back to the board's own origin.)
+    # each board's centroid, `calibrate.target_centres`: this checks the poses and their sigmas
+    # mapped back to the board's own origin, against the solve about that origin.)
     obj, il, ir, ref = bouguet
     offset = np.array([3000.0, -1500.0, 0.0])
     res = stereo_calibrate([o + offset for o in obj], il, ir, (640, 480), fix=("k3",))
@@ -97,6 +99,13 @@ def test_board_far_from_its_origin(bouguet):
     moved = np.c_[ref.rvecs, ref.tvecs - (rotation_np(ref.rvecs) @ offset)]
     assert np.max(np.abs(np.c_[res.rvecs, res.tvecs] - moved) / ref.std_extrinsics) < 1e-3
     np.testing.assert_allclose(res.std_extrinsics[:, :3], ref.std_extrinsics[:, :3], rtol=1e-4)
+    # The translations' sigmas (which the pose Jacobians change), against the solve about the board's
+    # own origin.
+    monkeypatch.setattr(importlib.import_module("fitting.stereo_calibrate"), "target_centres",
+                        lambda X: None)
+    own = stereo_calibrate([o + offset for o in obj], il, ir, (640, 480), fix=("k3",))
+    assert abs(own.rms - res.rms) <= 1e-9
+    np.testing.assert_allclose(res.std_extrinsics, own.std_extrinsics, rtol=1e-4)
 
 
 def test_zero_baseline_is_not_a_rig(bouguet):
