@@ -294,10 +294,9 @@ def stereo_rectify(
         raise ValueError(f"image sizes must be (width, height) > 1, got {image_size}, "
                          f"{new_image_size}")
     # Each camera's epipole (the image of the other's centre, by its camera matrix: distortion is
-    # not applied) must lie outside its image: a
-    # baseline that points into the field of view (a rig looking along its baseline) has no planar
-    # rectification, and the rectifying rotations come out turned by about 90 degrees (OpenCV
-    # returns them without a word).
+    # not applied) must lie outside its image: a baseline that points into the field of view (a rig
+    # looking along its baseline) has no planar rectification, and the rectifying rotations come out
+    # turned by about 90 degrees (OpenCV returns them without a word).
     for K, C, which in ((K1, -rodrigues(om).T @ T, "left"), (K2, T, "right")):
         e = K @ C
         z = jnp.where(e[2] != 0, e[2], 1.0)

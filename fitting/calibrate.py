@@ -274,10 +274,7 @@ def centre_poses(poses, c):
 
 def uncentre_poses(poses, c):
     """`centre_poses`' inverse: `t = t' - R c`."""
-    if c is None:
-        return poses
-    R = zhang.rotation_np(poses[:, :3])
-    return np.concatenate([poses[:, :3], poses[:, 3:] - np.sum(R * c[:, None, :], -1)], axis=1)
+    return poses if c is None else centre_poses(poses, -c)
 
 
 def pose_jacobians(rvecs, c):
@@ -287,7 +284,8 @@ def pose_jacobians(rvecs, c):
     from them is `G C G^T` for the reported poses."""
     if c is None:
         return None
-    R, Jl = zhang.rotation_and_left_jacobian_np(rvecs)
+    with jax.enable_x64(True):  # (float64 whatever the caller's setting; on first use only)
+        R, Jl = (np.asarray(M) for M in rotation_and_left_jacobian(jnp.asarray(rvecs, jnp.float64)))
     Rc = np.sum(R * c[:, None, :], -1)
     x, y, z = Rc[:, 0, None], Rc[:, 1, None], Rc[:, 2, None]
     G = np.zeros((len(c), 6, 6))

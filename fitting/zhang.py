@@ -574,29 +574,6 @@ def rodrigues_np(R: np.ndarray) -> np.ndarray:
     return out
 
 
-def rotation_and_left_jacobian_np(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """`R(r)` and the left Jacobian `Jl(r)` of SO(3) of `(V, 3)` rotation vectors, both `(V, 3, 3)`
-    (numpy; `R(r + dr) = exp([Jl(r) dr]x) R(r)` to first order): `R = I + a K + b K^2`,
-    `Jl = I + b K + c K^2`, `K = [r]x`, with the coefficients from their series below `t^2 = 1e-4`
-    (`fitting.calibrate.rotation_and_left_jacobian` in JAX)."""
-    r = np.asarray(r, float)
-    t2 = np.sum(r * r, -1)[:, None, None]
-    small = t2 < 1e-4
-    t2s = np.where(small, 1.0, t2)
-    t = np.sqrt(t2s)
-    sn = np.sin(t)
-    a = np.where(small, 1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0)), sn / t)
-    b = np.where(small, 0.5 - t2 / 24.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0)),
-                 (1.0 - np.cos(t)) / t2s)
-    c = np.where(small, 1.0 / 6.0 - t2 / 120.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0)),
-                 (1.0 - sn / t) / t2s)
-    K = np.zeros(r.shape + (3,))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -r[:, 2], r[:, 1], -r[:, 0]
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = r[:, 2], -r[:, 1], r[:, 0]
-    K2 = r[:, :, None] * r[:, None, :] - t2 * np.eye(3)
-    return np.eye(3) + a * K + b * K2, np.eye(3) + b * K + c * K2
-
-
 def rotation_np(r: np.ndarray) -> np.ndarray:
     """Rotation matrices of `(..., 3)` rotation vectors (numpy Rodrigues)."""
     r = np.asarray(r, float)
